@@ -24,7 +24,9 @@ from vesifem.dynamics.scene import Scene
 from vesifem.io.tables import write_csv
 
 # simulation-time steps below each scheme's stability limit at 642 nodes (demo_stability);
-# the trapezoidal fixed-point iteration needs a step well inside the explicit limit to contract
+# the trapezoidal fixed-point iteration needs a step well inside the explicit limit to contract.
+# The explicit limits scale like h³, so they shrink 8x per finer level (EXPLICIT_SCALING).
+EXPLICIT_SCALING = 8.0
 DT = {"euler": 1e-4, "rk2": 1e-4, "trapezoidal": 3e-5, "semi-implicit": 0.025}
 
 
@@ -38,6 +40,8 @@ def main(levels=(3, 4), steps=5, operators=("fem-p1-lumped", "loop"),
         for level in levels:
             for integ in INTEGRATORS:
                 dt = DT[integ] * 2.0  # reported units at Ca = 2
+                if integ != "semi-implicit":
+                    dt /= EXPLICIT_SCALING ** (level - 3)
                 s = Scene.from_dict({
                     "shape": {"kind": "oblate", "reduced_volume": 0.635, "level": level},
                     "model": {"operator": op, "wall": True, "height": 1.1, "ca": 2.0},

@@ -9,8 +9,13 @@
 # Stability criterion: ``steps`` steps from the start of the shear run without a fault (NaN,
 # blow-up, inverted triangle, area or volume drift beyond 5 % despite the production drift
 # corrections, a solver failure) and with the bending energy staying below 1.5 times its
-# initial value. The bisection runs on log(dt) in
-# simulation time between 1e-6 and 1 (1 is reported as "≥ 1": never unstable below it).
+# initial value. Without a prior estimate the bisection runs on log(dt) in simulation time
+# between 1e-6 and 1 (1 is reported as "≥ 1": never unstable below it). With one - the same
+# integrator and Ca one mesh level coarser, scaled by the h³ law for the explicit schemes
+# (h halves per level, so 1/8) and unscaled for the semi-implicit one - the search first
+# brackets the limit by doubling or halving from that estimate and then bisects the factor-2
+# bracket (``iters`` halvings of log dt), which costs about half the trials: what makes the
+# 2562-node row affordable on two cores.
 #
 # Then the extreme cases - Ca = 50, v = 0.59, h0 = 1.02 - each run to their end time with the
 # invariants held or stop with a named fault; none may hang or return garbage.
@@ -29,7 +34,7 @@ import numpy as np
 from vesifem.dynamics.integrators import INTEGRATORS
 from vesifem.dynamics.run import SimulationError, run
 from vesifem.dynamics.scene import Scene
-from vesifem.io.tables import write_csv
+from vesifem.io.tables import read_csv, write_csv
 
 # -
 
@@ -58,12 +63,36 @@ def is_stable(level, ca, integrator, dt_sim, steps) -> tuple[bool, str]:
     return True, ""
 
 
-def largest_stable_dt(level, ca, integrator, steps, iters):
-    lo, hi = np.log(1e-6), np.log(1.0)
-    ok, _ = is_stable(level, ca, integrator, 1.0, steps)
-    if ok:
-        return 1.0, "never unstable up to dt = 1"
-    why = ""
+def largest_stable_dt(level, ca, integrator, steps, iters, guess=None):
+    """Largest stable dt (simulation time) and the fault seen just above it.
+
+    Args:
+        guess: an estimate of the limit; None searches the whole range [1e-6, 1].
+    """
+    if guess is None:
+        ok, _ = is_stable(level, ca, integrator, 1.0, steps)
+        if ok:
+            return 1.0, "never unstable up to dt = 1"
+        lo, hi, why = np.log(1e-6), 0.0, ""
+    else:
+        dt = float(min(max(guess, 1e-6), 1.0))
+        ok, why = is_stable(level, ca, integrator, dt, steps)
+        if ok:  # double until unstable
+            lo = hi = np.log(dt)
+            while ok:
+                if hi >= 0.0:
+                    return 1.0, "never unstable up to dt = 1"
+                lo, hi = hi, min(hi + np.log(2.0), 0.0)
+                ok, why = is_stable(level, ca, integrator, float(np.exp(hi)), steps)
+        else:  # halve until stable
+            lo = hi = np.log(dt)
+            while not ok:
+                if lo <= np.log(1e-6):
+                    return 1e-6, why
+                hi, lo = lo, lo - np.log(2.0)
+                ok, reason = is_stable(level, ca, integrator, float(np.exp(lo)), steps)
+                if not ok:
+                    why = reason
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
         ok, reason = is_stable(level, ca, integrator, float(np.exp(mid)), steps)
@@ -72,6 +101,16 @@ def largest_stable_dt(level, ca, integrator, steps, iters):
         else:
             hi, why = mid, reason
     return float(np.exp(lo)), why
+
+
+def estimate(rows, level, ca, integrator):
+    """Prior estimate from the row one level coarser (h³ law for explicit schemes), or None."""
+    prev = [r for r in rows if (int(r["level"]), float(r["ca"]), r["integrator"])
+            == (level - 1, ca, integrator)]
+    if not prev:
+        return None
+    dt = float(prev[0]["dt_max"])
+    return dt if integrator == "semi-implicit" else dt / 8.0
 
 
 def extreme_cases(quick: bool):
@@ -101,13 +140,13 @@ def extreme_cases(quick: bool):
 
 
 def main(levels=(2, 3), cas=(0.0, 0.5, 2.0, 10.0, 50.0), out=Path("demos/output/stability"),
-         quick=False):
+         quick=False, integrators=INTEGRATORS, prior=None, extremes=True):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if quick:
-        levels, cas = (2,), (0.0, 2.0)
-    steps, iters = (4, 3) if quick else (12, 7)
-    integrators = ("euler", "semi-implicit") if quick else INTEGRATORS
+        levels, cas, integrators = (2,), (0.0, 2.0), ("euler", "semi-implicit")
+    steps = 4 if quick else 12
+    known = list(read_csv(prior)) if prior is not None else []
     rows = []
     print(f"{'level':>5s} {'nodes':>6s} {'Ca':>5s} {'integrator':>14s} {'dt_max (t)':>11s} "
           f"{'dt_max (γ̇t)':>12s}  first failure above")
@@ -115,13 +154,16 @@ def main(levels=(2, 3), cas=(0.0, 0.5, 2.0, 10.0, 50.0), out=Path("demos/output/
         for ca in cas:
             for integ in integrators:
                 t0 = time.perf_counter()
-                dtm, why = largest_stable_dt(level, ca, integ, steps, iters)
+                guess = estimate(rows + known, level, ca, integ)
+                iters = (3 if quick else 7) if guess is None else 3
+                dtm, why = largest_stable_dt(level, ca, integ, steps, iters, guess)
                 rows.append(dict(level=level, nodes=10 * 4**level + 2, ca=ca, integrator=integ,
                                  dt_max=dtm, dt_max_reported=dtm * (ca if ca > 0 else 1.0),
                                  failure=why, seconds=time.perf_counter() - t0))
+                write_csv(out / "stability.csv", rows)  # incrementally: a long study loses nothing
                 r = rows[-1]
                 print(f"{level:5d} {r['nodes']:6d} {ca:5g} {integ:>14s} {dtm:11.3g} "
-                      f"{r['dt_max_reported']:12.3g}  {why}")
+                      f"{r['dt_max_reported']:12.3g}  {why}", flush=True)
     write_csv(out / "stability.csv", rows)
     import matplotlib as mpl
 
@@ -143,20 +185,24 @@ def main(levels=(2, 3), cas=(0.0, 0.5, 2.0, 10.0, 50.0), out=Path("demos/output/
     fig.tight_layout()
     fig.savefig(out / "stability.png", dpi=100)
     plt.close(fig)
-    print("\nextreme cases (semi-implicit):")
-    ext = extreme_cases(quick)
-    write_csv(out / "extreme_cases.csv", ext)
+    ext = []
+    if extremes:
+        print("\nextreme cases (semi-implicit):")
+        ext = extreme_cases(quick)
+        write_csv(out / "extreme_cases.csv", ext)
     # The demo's claims: where bending sets the step (Ca <= 2) the semi-implicit limit exceeds
     # euler's by at least 10x at every resolution (at Ca = 10-50 both are limited by the
     # explicitly treated shear advection, γ̇ dt of a few tenths - measured), and every extreme
     # case ended cleanly.
-    for level in levels:
-        for ca in [c for c in cas if c <= 2.0]:
-            e = next(r["dt_max"] for r in rows
-                     if (r["level"], r["ca"], r["integrator"]) == (level, ca, "euler"))
-            s = next(r["dt_max"] for r in rows
-                     if (r["level"], r["ca"], r["integrator"]) == (level, ca, "semi-implicit"))
-            assert s >= 10 * e, (level, ca, e, s)
+    if {"euler", "semi-implicit"} <= set(integrators):
+        for level in levels:
+            for ca in [c for c in cas if c <= 2.0]:
+                e = next(r["dt_max"] for r in rows
+                         if (r["level"], r["ca"], r["integrator"]) == (level, ca, "euler"))
+                s = next(r["dt_max"] for r in rows
+                         if (r["level"], r["ca"], r["integrator"])
+                         == (level, ca, "semi-implicit"))
+                assert s >= 10 * e, (level, ca, e, s)
     assert all(r["ok"] for r in ext)
     return rows, ext
 
@@ -164,7 +210,14 @@ def main(levels=(2, 3), cas=(0.0, 0.5, 2.0, 10.0, 50.0), out=Path("demos/output/
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--levels", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--cas", type=float, nargs="+", default=[0.0, 0.5, 2.0, 10.0, 50.0])
+    ap.add_argument("--integrators", nargs="+", default=list(INTEGRATORS),
+                    choices=list(INTEGRATORS))
+    ap.add_argument("--prior", type=Path, default=None,
+                    help="stability.csv of a coarser study whose limits seed the search")
+    ap.add_argument("--no-extremes", action="store_true")
     ap.add_argument("--out", type=Path, default=Path("demos/output/stability"))
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    main(tuple(a.levels), out=a.out, quick=a.quick)
+    main(tuple(a.levels), tuple(a.cas), out=a.out, quick=a.quick,
+         integrators=tuple(a.integrators), prior=a.prior, extremes=not a.no_extremes)

@@ -38,6 +38,7 @@ from vesifem.dynamics.scene import Scene
 from vesifem.dynamics.state import VesicleState
 from vesifem.geometry import measures, spheroid_for_reduced_volume
 from vesifem.geometry.mesh import MeshError, SurfaceMesh
+from vesifem.io.tables import read_csv
 from vesifem.operators import make_operator
 
 logger = logging.getLogger(__name__)
@@ -247,7 +248,7 @@ class _Writer:
             with open(self.csv_path, "w", newline="") as f:
                 csv.writer(f).writerow(COLUMNS)
         else:  # keep the rows up to the checkpoint
-            rows = read_diagnostics_rows(self.csv_path)
+            rows = read_csv(self.csv_path)
             keep = [r for r in rows if int(float(r["step"])) <= resume_step]
             with open(self.csv_path, "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=COLUMNS)
@@ -277,14 +278,9 @@ class _Writer:
         _atomic_write(self.series_path, json.dumps(series, indent=1))
 
 
-def read_diagnostics_rows(path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def read_diagnostics(path) -> dict:
     """diagnostics.csv as a dict of float arrays."""
-    rows = read_diagnostics_rows(path)
+    rows = read_csv(path)
     return {c: np.array([float(r[c]) if r[c] not in ("", "None") else np.nan for r in rows])
             for c in COLUMNS}
 

@@ -20,6 +20,12 @@ def write_csv(path, rows: list[dict]) -> Path:
     return path
 
 
+def read_csv(path) -> list[dict]:
+    """A CSV table as a list of dicts of strings (the inverse of write_csv)."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def median_time(fn, repeat: int):
     """(median wall time of ``repeat`` calls of fn(), the last return value)."""
     ts, out = [], None
