@@ -253,7 +253,8 @@ class VesicleModel:
             Bs = Y @ Y
             A = np.empty((3 * n, 3 * n))
             for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
-                A[:, comp::3] = (dt * kappa) * (G[:, comp::3] @ Bs)
+                # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
+                A[:, comp::3] = (dt * kappa) * (np.ascontiguousarray(G[:, comp::3]) @ Bs)
             A += L3.toarray()
             DT = D.T.tocsr()
             MinvDT = np.empty((3 * n, nt))
