@@ -152,7 +152,6 @@ def test_near_singular_off_surface_targets(order):
 
 def test_loop_surface_single_layer():
     """The Loop limit surface goes through the same quadrature loop (Loop evaluator)."""
-    from vesifem.bem import BemSurface
     from vesifem.loop import subdivision_sphere
     from vesifem.operators import make_operator
 
@@ -161,7 +160,7 @@ def test_loop_surface_single_layer():
         m = subdivision_sphere(level)
         op = make_operator("loop", m)
         X = op.fit_control_points(np.asarray(m.points))
-        S = BemSurface.from_loop(op).single_layer(X)
+        S = op.bem_surface().single_layer(X)
         f = np.array([0.0, 0.0, 1.0])
         u = S.apply(np.tile(f, (m.n_points, 1)))  # Loop coefficients of a uniform field
         errs.append(np.abs(u - 2 * f / 3).max())

@@ -46,11 +46,13 @@ def test_run_plot_and_resume(tmp_path):
 
 
 def test_exit_codes_for_bad_scene_and_fault(tmp_path):
+    """2: bad input, 1: a fault mid-run (here the gap to the wall: min_gap above the start's
+    gap is refused up front, so a fault needs an approach; see test_reliability)."""
     bad = tmp_path / "bad.toml"
     bad.write_text(SMALL.format(wall="true", height=1.5).replace("0.75", "1.5"))
     r = cli("run", str(bad), "--out", str(tmp_path / "o1"), "--quiet")
     assert r.returncode == 2 and "reduced_volume" in r.stderr
     low = tmp_path / "low.toml"
-    low.write_text(SMALL.format(wall="true", height=0.2))
+    low.write_text(SMALL.format(wall="true", height=1.5) + "[stop]\nmax_velocity = 1e-6\n")
     r = cli("run", str(low), "--out", str(tmp_path / "o2"), "--quiet")
-    assert r.returncode == 1 and "wall" in r.stderr
+    assert r.returncode == 1 and "[blow-up]" in r.stderr

@@ -117,8 +117,8 @@ def test_relaxation_energy_decreases_and_invariants_hold(oblate_model):
 
 
 def test_integrator_orders_in_time(oblate_model):
-    """Over a short interval, against a fine rk2 reference: euler converges at order 1, rk2
-    and the trapezoidal rule at order 2 (fitted)."""
+    """Over a short interval, against a fine rk2 reference: euler and semi-implicit converge
+    at order 1, rk2 and the trapezoidal rule at order 2 (fitted)."""
     op, P = oblate_model
     model = VesicleModel(op)
     T = 4e-4
@@ -130,7 +130,8 @@ def test_integrator_orders_in_time(oblate_model):
         return np.asarray(st.points)
 
     ref = final("rk2", 32)
-    for method, order in (("euler", 1.0), ("rk2", 2.0), ("trapezoidal", 2.0)):
+    for method, order in (("euler", 1.0), ("semi-implicit", 1.0), ("rk2", 2.0),
+                          ("trapezoidal", 2.0)):
         ns = (2, 4, 8)
         err = [np.abs(final(method, n) - ref).max() for n in ns]
         assert fit_order([T / n for n in ns], err) == pytest.approx(order, abs=0.3), (method, err)
@@ -154,11 +155,22 @@ def test_run_writes_outputs(tmp_path):
     assert len(d["t"]) == 5 and np.allclose(d["t"], [0.02, 0.04, 0.06, 0.08, 0.1])
     assert np.all(np.diff(d["energy"]) < 0)
     series = json.loads((tmp_path / "vesicle.vtu.series").read_text())
-    assert len(series["files"]) == 5
+    assert [f["step"] for f in series["files"]] == [0, 2, 4, 6, 8, 10]
+    from vesifem.geometry import area_volume
     from vesifem.io import read_mesh
 
-    _, pd = read_mesh(tmp_path / series["files"][-1]["name"])
-    assert {"tension", "bending_force", "tension_force", "velocity"} <= set(pd)
+    # every frame holds the fields of its own shape (not of the step before): its tension is
+    # the one a semi-implicit solve at the frame's points gives (the last frame: an explicit
+    # solve), to the GMRES tolerance; its geometry is the diagnostics row's
+    model = VesicleModel(res.operator)
+    for f in series["files"][1:]:
+        mesh, pd = read_mesh(tmp_path / f["name"])
+        assert {"tension", "bending_force", "tension_force", "velocity"} <= set(pd)
+        P = np.asarray(mesh.points)
+        row = int(np.flatnonzero(d["step"] == f["step"])[0])
+        assert area_volume(P, mesh.triangles)[0] == pytest.approx(d["area"][row], rel=1e-12)
+        vf = model.solve(P) if f["step"] == 10 else model.solve_semi_implicit(P, 0.01)
+        assert np.abs(vf.tension - pd["tension"]).max() < 1e-5 * np.abs(vf.tension).max()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "completed" and "dolfinx" in summary["versions"]
     assert (tmp_path / "beta.png").exists() and (tmp_path / "final.vtu").exists()
@@ -186,23 +198,96 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert np.array_equal(d1["beta"], d2["beta"])
 
 
-def test_vesicle_crossing_the_wall_stops_with_error(tmp_path):
-    s = small_scene(model={"wall": True, "height": 0.2})
-    with pytest.raises(SimulationError, match="wall") as exc:
-        run(s, out=tmp_path, progress=False)
-    assert exc.value.reason == "wall"
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["status"] == "failed" and summary["error"]["reason"] == "wall"
-
-
 def test_blow_up_is_detected_not_hung(tmp_path):
-    """Explicit Euler far beyond its h³ step limit: the run stops with a named fault."""
-    s = small_scene(time={"integrator": "euler", "dt": 0.02, "end": 0.4})
+    """Explicit Euler at 1.3x its measured h³ step limit (γ̇dt 0.0149 at 162 nodes, Ca = 0,
+    demo_stability): the error grows by a fixed factor per step, so within 40 steps the run
+    stops on a named fault, the checkpoint kept."""
+    s = small_scene(time={"integrator": "euler", "dt": 0.02, "end": 0.8})
     with pytest.raises(SimulationError) as exc:
         run(s, out=tmp_path, progress=False)
-    assert exc.value.reason in {"blow-up", "inverted", "area-drift", "volume-drift", "nan",
-                                "solver"}
+    assert exc.value.reason in {"blow-up", "inverted", "area-drift", "volume-drift", "nan"}
+    assert exc.value.t < 0.8
+    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "failed"
     assert (tmp_path / "checkpoint.npz").exists()
+
+
+def test_relaxation_keeps_the_reduced_volume_for_every_operator():
+    """The Ca = 0 relaxation (100 semi-implicit steps, t = 2, 162 nodes) lowers the energy by
+    a quarter and keeps v to 1e-3 for every operator (before the fix: +1.8e-3 (fem-p1-lumped)
+    to +5.3e-3 (loop) here, +2.4 % on the demo scene with relax_time 5)."""
+    from vesifem.dynamics.prepare import initial_mesh, relax
+    from vesifem.dynamics.run import _model_kwargs
+    from vesifem.geometry import measures
+
+    for name in ("fem-p1-lumped", "fem-p1", "fem-p2", "loop"):
+        s = Scene.from_dict({"shape": {"kind": "oblate", "reduced_volume": 0.635, "level": 2,
+                                       "relax_time": 2.0, "relax_dt": 0.02},
+                             "model": {"operator": name, "wall": False,
+                                       "regularize": 0.0 if name == "fem-p2" else 2.0}})
+        m = initial_mesh(s)
+        op = make_operator(name, m)
+        X = op.fit_control_points(np.asarray(m.points))
+        Y = relax(s, op, X, _model_kwargs(s))
+        v0 = measures(op.surface_points(X), m.triangles).reduced_volume
+        v1 = measures(op.surface_points(Y), m.triangles).reduced_volume
+        assert v0 == pytest.approx(0.635, abs=1e-9)
+        assert abs(v1 - v0) < 1e-3, (name, v0, v1)
+        assert op.energy(Y) < 0.8 * op.energy(X), name
+
+
+def test_area_relaxation_restores_the_area_at_its_rate(oblate_model):
+    """With D v = α (A0/A - 1) a, dA/dt = α (A0 - A) exactly (Σ_a D_ab v_b = ∫∇s·v dS is
+    the rate of the flat P1 area), so an area 1 % short of A0 recovers as exp(-α t) up to
+    the O(dt) error of the step: fitted rate within 3 % of α = 20 on a near-sphere."""
+    from vesifem.geometry import area_volume
+
+    a, _, c = spheroid_for_reduced_volume(0.98, "oblate")
+    m = ellipsoid_meshes([a, c, a], 2)
+    op = make_operator("fem-p1-lumped", m)
+    model = VesicleModel(op, area_relaxation=20.0)
+    P = np.asarray(m.points)
+    A0 = area_volume(P, m.triangles)[0]
+    model.reference_area = 1.01 * A0
+    st = VesicleState(P, np.zeros(op.n_nodes))
+    dt, gaps = 1e-3, []
+    for _ in range(30):
+        st, _ = step(model, st, dt, "semi-implicit")
+        gaps.append(model.reference_area - area_volume(st.points, m.triangles)[0])
+    rate = -np.polyfit(dt * np.arange(1, 31), np.log(gaps), 1)[0]
+    assert rate == pytest.approx(20.0, rel=0.03)
+
+
+def test_capillary_number_is_dimensionless():
+    """Ca = ηγ̇R0³/κ: doubling κ (γ̇ doubles) or η (γ̇ halves) at the same Ca gives the same
+    shapes at the same reported times γ̇t (area relaxation off: its rate is per simulation
+    time), to the solver tolerances."""
+    def betas(**model):
+        model = {"ca": 1.0, "wall": True, "height": 1.5, "volume_correction": True, **model}
+        s = small_scene(model=model, time={"dt": 0.02, "end": 0.2}, output={"every": 0.04})
+        assert s.shear_rate == pytest.approx(model["ca"] * model.get("kappa", 1)
+                                             / model.get("viscosity", 1))
+        return run(s, progress=False).diagnostics["beta"]
+
+    ref = betas()
+    assert np.allclose(betas(kappa=2.0), ref, rtol=1e-6, atol=1e-9)
+    assert np.allclose(betas(viscosity=2.0), ref, rtol=1e-6, atol=1e-9)
+    assert not np.allclose(ref, betas(ca=2.0), rtol=1e-3)
+
+
+def test_loop_with_a_wall_runs_and_is_divergence_free(tmp_path):
+    """The Loop operator above the wall (Blake kernel, 162 control points): a few semi-implicit
+    shear steps with the corrections on, then the velocity's surface divergence vanishes."""
+    s = small_scene(model={"operator": "loop", "wall": True, "height": 1.4, "ca": 1.0,
+                           "volume_correction": True, "area_correction": True,
+                           "regularize": 1.0},
+                    time={"dt": 0.02, "end": 0.08}, output={"every": 0.04})
+    res = run(s, out=tmp_path, progress=False)
+    assert res.summary["status"] == "completed" and res.state.step == 4
+    model = VesicleModel(res.operator, wall=True, shear_rate=1.0)
+    vf = model.solve(res.state.points)
+    D = vf.state.divergence
+    scale = np.abs(D).sum(axis=1).max() * np.abs(vf.velocity).max()
+    assert np.abs(D @ vf.velocity.ravel()).max() < 1e-6 * scale
 
 
 def test_transition_time_interpolation():

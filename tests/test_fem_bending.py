@@ -130,11 +130,17 @@ def spheroid_rows(kind, name):
 #   fem-p1-lumped   1.9 / 1.8                 -0.03 / 0.46    1.3 / 1.3
 #   fem-p2          4.7 / 5.8                 -0.2 / -0.3     1.4 / 1.0
 #   loop            2.6 / 2.1                 0.9 / 1.3       2.4 / 2.5
-EXPECTED = {  # (min energy order, max nodal-force order, velocity order bounds)
-    "fem-p1": (0.5, 0.0, (-0.5, 0.5)),
-    "fem-p1-lumped": (1.7, 0.6, (1.0, 9.0)),
-    "fem-p2": (4.0, 0.0, (0.9, 9.0)),
-    "loop": (2.0, 9.0, (2.0, 9.0)),
+# Finest (2562-node) errors measured 2026-12-14, oblate / prolate: nodal force L2 fem-p1
+# 5.85 / 3.33, fem-p1-lumped 0.84 / 0.52, fem-p2 1.10 / 1.28; velocity L2 fem-p1 0.74 / 0.54,
+# fem-p1-lumped 0.135 / 0.163, fem-p2 0.15 / 0.26. The nodal-force and fem-p1 velocity
+# figures are known defects, asserted as bounds to be improved (they must not get worse), not
+# as non-convergence to keep: a better operator passes them.
+EXPECTED = {  # (min energy order, max finest nodal-force error, min velocity order,
+    #              max finest velocity error)
+    "fem-p1": (0.5, 9.0, -0.5, 1.0),
+    "fem-p1-lumped": (1.7, 1.3, 1.0, 0.3),
+    "fem-p2": (4.0, 2.0, 0.9, 0.4),
+    "loop": (2.0, None, 2.0, 0.3),
 }
 
 
@@ -152,12 +158,12 @@ def test_convergence_against_analytic_spheroid_force(kind, name):
     measure; its nodal force error is limited by the valence-5 vertices (test_loop_operator)."""
     rows = spheroid_rows(kind, name)
     h = [r.h for r in rows]
-    e_min, f_max, (v_lo, v_hi) = EXPECTED[name]
+    e_min, f_bound, v_order, v_bound = EXPECTED[name]
     assert fit_order(h, [r.energy for r in rows]) > e_min
-    assert fit_order(h, [r.force_l2 for r in rows]) < f_max
-    assert v_lo < fit_order(h, [r.velocity_l2 for r in rows]) < v_hi
-    if name != "fem-p1":
-        assert rows[-1].velocity_l2 < 0.3
+    if f_bound is not None:
+        assert rows[-1].force_l2 < f_bound
+    assert fit_order(h, [r.velocity_l2 for r in rows]) > v_order
+    assert rows[-1].velocity_l2 < v_bound
 
 
 def test_fem_against_loop_on_the_same_meshes():
@@ -182,5 +188,7 @@ def test_fem_against_loop_on_the_same_meshes():
             du = S.apply(r.force - floop)
             diffs[name].append(float(np.sqrt((du**2).sum() / (S.apply(floop) ** 2).sum())))
     assert fit_order(hs, diffs["fem-p2"]) > 0.6 and diffs["fem-p2"][-1] < 0.4
-    assert abs(fit_order(hs, diffs["fem-p1-lumped"])) < 0.5 and max(diffs["fem-p1-lumped"]) < 0.3
-    assert fit_order(hs, diffs["fem-p1"]) < 0 and min(diffs["fem-p1"]) > 1.0
+    # known defects, bounds to be improved: fem-p1-lumped does not approach Loop here, fem-p1
+    # moves away from it
+    assert max(diffs["fem-p1-lumped"]) < 0.3
+    assert max(diffs["fem-p1"]) < 2.0

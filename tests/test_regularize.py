@@ -1,11 +1,15 @@
-"""Tangential mesh regularisation and the volume correction leave the shape unchanged beyond
+"""Tangential mesh regularisation and the area/volume projection leave the shape unchanged beyond
 discretisation error."""
 
 import numpy as np
 import pytest
 
 from vesifem.analysis.bending import ellipsoid_meshes
-from vesifem.dynamics.regularize import tangential_smoothing, vertex_normals, volume_correction
+from vesifem.dynamics.regularize import (
+    project_area_volume,
+    tangential_smoothing,
+    vertex_normals,
+)
 from vesifem.dynamics.run import mesh_quality
 from vesifem.geometry import measures, project_to_ellipsoid
 
@@ -41,15 +45,25 @@ def test_smoothing_improves_quality_and_keeps_shape(order, rng):
     assert np.abs(r - 1).max() < 0.02
 
 
-def test_volume_correction_restores_volume():
-    m = ellipsoid_meshes([1.2, 1.0, 0.8], 3)
+@pytest.mark.parametrize("order", [1, 2])
+def test_area_volume_projection(order, rng):
+    """The projection restores A and V to 1e-12 with a displacement of the size of the drift
+    (the smallest one: along the constraint gradients), on flat and on 6-node meshes; with
+    one target it leaves the other quantity free."""
+    m = ellipsoid_meshes([1.2, 1.0, 0.8], 3 - (order == 2), order)
     P = np.asarray(m.points)
     s0 = measures(P, m.triangles)
-    Q = P * 0.99  # lost 3 % of the volume
-    s = measures(Q, m.triangles)
-    R = volume_correction(Q, vertex_normals(Q, np.asarray(m.triangles), m.n_points), s.volume,
-                          s.area, s0.volume)
-    assert measures(R, m.triangles).volume == pytest.approx(s0.volume, rel=2e-4)
+    Q = P * np.array([0.99, 1.01, 0.995]) + 1e-3 * rng.normal(size=P.shape)
+    R = project_area_volume(Q, m.triangles, s0.area, s0.volume)
+    s = measures(R, m.triangles)
+    assert s.area == pytest.approx(s0.area, rel=1e-12)
+    assert s.volume == pytest.approx(s0.volume, rel=1e-12)
+    drift = max(abs(measures(Q, m.triangles).area / s0.area - 1),
+                abs(measures(Q, m.triangles).volume / s0.volume - 1))
+    assert np.linalg.norm(R - Q, axis=1).max() < 3 * drift
+    Rv = project_area_volume(Q, m.triangles, None, s0.volume)
+    assert measures(Rv, m.triangles).volume == pytest.approx(s0.volume, rel=1e-12)
+    assert measures(Rv, m.triangles).area != pytest.approx(s0.area, rel=1e-6)
 
 
 def test_p2_regularisation_is_refused():

@@ -21,9 +21,13 @@ Heavy sub-packages (DOLFINx, numba kernels) are imported lazily.
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 from typing import Any
 
-__version__ = "0.1.0"
+try:  # the installed package's metadata (pyproject.toml), not a second copy of the number
+    __version__ = importlib.metadata.version("vesifem")
+except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare source tree
+    __version__ = "0+unknown"
 
 _LAZY = {
     "make_operator": "vesifem.operators",

@@ -2,10 +2,12 @@
 
 Units
 -----
-Lengths are in units of R0 = (3V/4π)^(1/3) (the radius of the sphere of the vesicle's volume),
-viscosity η = 1 and bending modulus κ = 1. Time is then in units of ηR0³/κ, and the capillary
-number Ca = ηγ̇R0³/κ equals the shear rate γ̇: a time t in these units is reported as γ̇t = Ca·t
-(for Ca = 0, as t).
+Lengths are in units of R0 = (3V/4π)^(1/3) (the radius of the sphere of the vesicle's volume).
+A scene may set η and κ; the simulation time is then in units of R0 (and η, κ as given), and
+the capillary number Ca = ηγ̇R0³/κ fixes the shear rate γ̇ = Ca κ/(η R0³)
+(:func:`shear_rate`). A time t is reported dimensionless: as γ̇t for Ca > 0 and as
+t κ/(η R0³) for Ca = 0 (:func:`time_scale`). With the defaults η = κ = 1, Ca equals γ̇ and a
+time t is reported as Ca·t (for Ca = 0, as t).
 
 Surface orientation and curvature
 ---------------------------------
@@ -54,3 +56,14 @@ Arrays
 WALL_AXIS = 1
 #: Index of the flow direction of the imposed shear v∞ = γ̇ y e_x.
 FLOW_AXIS = 0
+
+
+def shear_rate(ca: float, kappa: float = 1.0, viscosity: float = 1.0, r0: float = 1.0) -> float:
+    """γ̇ = Ca κ / (η R0³): the shear rate of capillary number ``ca`` (1/simulation time)."""
+    return ca * kappa / (viscosity * r0**3)
+
+
+def time_scale(ca: float, kappa: float = 1.0, viscosity: float = 1.0, r0: float = 1.0) -> float:
+    """Reported time per simulation time: γ̇ for Ca > 0, κ/(η R0³) (the bending relaxation
+    rate) for Ca = 0."""
+    return shear_rate(ca, kappa, viscosity, r0) if ca > 0 else kappa / (viscosity * r0**3)

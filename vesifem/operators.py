@@ -26,23 +26,14 @@ Conventions (signs, factors): :mod:`vesifem.conventions`.
 from __future__ import annotations
 
 import abc
-import inspect
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from vesifem.geometry.mesh import SurfaceMesh
-
-
-def _krylov_tol_keyword(fn) -> str:
-    """scipy renamed the relative tolerance ``tol`` -> ``rtol`` (1.12) and dropped ``tol``
-    (1.14); Debian 12 ships 1.10, Debian 13 1.15."""
-    return "rtol" if "rtol" in inspect.signature(fn).parameters else "tol"
-
-
-_CG_TOL = _krylov_tol_keyword(sla.cg)
+from vesifem import linalg
+from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
 
 class MassSolver:
@@ -77,18 +68,18 @@ class MassSolver:
             raise ValueError(f"unknown mass solver method {method!r}")
         self.iterations = 0
 
+    @property
+    def is_direct(self) -> bool:
+        """True when a solve is exact (diagonal or factorised M), not an iterative CG."""
+        return self._diag is not None or self._lu is not None
+
     def _cg(self, b: np.ndarray) -> np.ndarray:
-        count = [0]
-
-        def cb(_):
-            count[0] += 1
-
-        x, info = sla.cg(self.M, b, atol=0.0, M=self._jacobi, callback=cb,
-                         maxiter=10 * b.size, **{_CG_TOL: self.rtol})
-        if info != 0:
-            raise RuntimeError(f"mass-matrix CG did not converge (info={info})")
-        self.iterations += count[0]
-        return x
+        r = linalg.cg(self.M, b, self.rtol, M=self._jacobi, maxiter=10 * b.size)
+        if r.info != 0:
+            raise linalg.KrylovError(f"the mass-matrix CG did not converge (info={r.info}, "
+                                     f"relative residual {r.residual:.1e})")
+        self.iterations += r.iterations
+        return r.x
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.asarray(b, dtype=np.float64)
@@ -209,6 +200,28 @@ class SurfaceOperator(abc.ABC):
     def coefficients_from_values(self, values: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`values_at_nodes`."""
         return np.asarray(values)
+
+    def values_matrix(self) -> sp.csr_matrix:
+        """(N, N) sparse V with values_at_nodes(c) = V c (the identity for FE operators)."""
+        return sp.eye(self.n_nodes, format="csr")
+
+    def tension_at_nodes(self, gamma: np.ndarray) -> np.ndarray:
+        """(N,) values of the tension field γ (n_t,) at every mesh node: the tension nodes
+        carry their own; edge nodes of 6-node meshes (P1 tension on P2 geometry) the mean of
+        their edge's two vertices."""
+        out = np.full(self.n_nodes, np.nan)
+        out[self.tension_nodes] = gamma
+        if self.mesh.order == 2:
+            node, i, j = edge_node_parents(self.mesh.triangles)
+            out[node] = 0.5 * (out[i] + out[j])
+        return out
+
+    def bem_surface(self):
+        """The boundary-element surface (:class:`vesifem.bem.BemSurface`) of this operator:
+        the mesh's P1/P2 elements for finite elements, collocated at the nodes."""
+        from vesifem.bem import BemSurface
+
+        return BemSurface.from_mesh(self.mesh)
 
 
 _REGISTRY: dict[str, tuple[str, str, dict]] = {

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vesifem.geometry import project_to_ellipsoid, scale_to_ellipsoid, to_order2
-from vesifem.geometry.mesh import SurfaceMesh
+from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 from vesifem.io.tables import median_time
 from vesifem.loop import subdivision_sphere
 from vesifem.operators import make_operator
@@ -69,8 +69,6 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
         velocity: also compute ``velocity_l2`` (one single-layer apply per mesh).
         repeat: timing repeats of the force evaluation (median; JIT excluded).
     """
-    from vesifem.bem import BemSurface
-
     rows = []
     for level in levels:
         order = 2 if name == "fem-p2" else 1
@@ -93,8 +91,7 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
             fmax = float(err.max() / ref.max())
             vl2 = np.nan
             if velocity:
-                surf = BemSurface.from_loop(op) if name == "loop" else BemSurface.from_mesh(m)
-                S = surf.single_layer(X)
+                S = op.bem_surface().single_layer(X)
                 dens_ex = op.coefficients_from_values(fex)
                 du = S.apply(st.force - dens_ex)
                 ue = S.apply(dens_ex)
@@ -114,7 +111,6 @@ def loop_force_on(mesh: SurfaceMesh, loop_force: np.ndarray) -> np.ndarray:
     out = np.zeros((mesh.n_points, 3))
     out[:nv] = loop_force
     if mesh.order == 2:
-        e = np.asarray(mesh.triangles)
-        for k, (i, j) in enumerate(((0, 1), (1, 2), (2, 0))):
-            out[e[:, 3 + k]] = 0.5 * (loop_force[e[:, i]] + loop_force[e[:, j]])
+        node, i, j = edge_node_parents(mesh.triangles)
+        out[node] = 0.5 * (loop_force[i] + loop_force[j])
     return out

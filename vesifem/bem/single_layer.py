@@ -92,16 +92,19 @@ class BemSurface:
                    LAGRANGE)
 
     @classmethod
-    def from_loop(cls, op) -> BemSurface:
-        """From a :class:`vesifem.loop.operator.LoopOperator`: density dofs are the Loop
-        coefficients, collocation points the limit positions of the control vertices."""
-        el = op.elements
+    def from_loop(cls, elements, limit_matrix) -> BemSurface:
+        """Loop elements (:class:`vesifem.loop.patches.LoopElements`) with the (N, N) limit
+        matrix L of their control mesh: density dofs are the Loop coefficients, collocation
+        points the limit positions L X of the control vertices
+        (:meth:`vesifem.loop.operator.LoopOperator.bem_surface` builds it)."""
+        el = elements
         E = el.n_elements
+        n = limit_matrix.shape[0]
         ref = node_coordinates(1)
         ptr, se, uv = cls._csr(el.corners.ravel(), np.repeat(np.arange(E), 3),
-                               np.tile(ref, (E, 1)), op.n_nodes)
-        L = op.L
-        return cls("loop", op.n_nodes, ptr, se, uv, el.corners,
+                               np.tile(ref, (E, 1)), n)
+        L = limit_matrix
+        return cls("loop", n, ptr, se, uv, el.corners,
                    lambda X: loop_data(X, el), lambda X: L @ np.asarray(X, dtype=np.float64),
                    LOOP)
 

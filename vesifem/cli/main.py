@@ -1,5 +1,10 @@
-"""Command line: ``vesifem run SCENE.toml [--out DIR] [--resume DIR]``, ``vesifem plot DIR``,
-``vesifem demo``."""
+"""Command line: ``vesifem run SCENE.toml [--out DIR] [--end T]``, ``vesifem run --resume DIR
+[--end T]``, ``vesifem plot DIR``, ``vesifem demo``.
+
+Exit codes: 0 completed; 1 a fault stopped the run (its reason in summary.json, the last
+checkpoint kept; also SIGINT/SIGTERM, status "interrupted"); 2 bad input, refused with one
+line before any heavy work.
+"""
 
 from __future__ import annotations
 
@@ -11,28 +16,44 @@ from pathlib import Path
 DEFAULT_DEMO = Path(__file__).resolve().parents[2] / "demos" / "scenes" / "demo.toml"
 
 
-def _run(args) -> int:
-    from vesifem.dynamics.run import SimulationError, run
+def _load_scene(args):
+    """(scene, out, resume) from the command line; SceneError for anything wrong."""
+    from vesifem.dynamics.run import check_resume
     from vesifem.dynamics.scene import Scene, SceneError
 
+    if args.resume:
+        out = Path(args.resume)
+        if not (out / "scene.toml").is_file():
+            raise SceneError(f"{out} is not a run directory (no scene.toml)")
+        given = Scene.from_toml(args.scene) if args.scene is not None else None
+        scene = check_resume(given, out)
+        if args.end is not None:
+            scene = scene.with_end(args.end)
+        return scene, out, True
+    if args.scene is None:
+        raise SceneError("a SCENE.toml (or --resume DIR) is required")
+    scene = Scene.from_toml(args.scene)
+    if args.end is not None:
+        scene = scene.with_end(args.end)
+    return scene, (Path(args.out) if args.out else Path("runs") / scene.name), False
+
+
+def _run(args) -> int:
+    """Exit 0: completed; 1: a fault stopped the run (outputs and checkpoint kept); 2: bad
+    input (scene, mesh file, memory), refused before any heavy work."""
+    from vesifem.dynamics.run import SimulationError, run
+    from vesifem.dynamics.scene import SceneError
+    from vesifem.geometry.mesh import MeshError
+
     try:
-        if args.resume:
-            out = Path(args.resume)
-            scene = Scene.from_toml(out / "scene.toml") if args.scene is None else \
-                Scene.from_toml(args.scene)
-            resume = True
-        else:
-            if args.scene is None:
-                print("vesifem run: a SCENE.toml (or --resume DIR) is required", file=sys.stderr)
-                return 2
-            scene = Scene.from_toml(args.scene)
-            out = Path(args.out) if args.out else Path("runs") / scene.name
-            resume = False
+        scene, out, resume = _load_scene(args)
+        res = run(scene, out=out, resume=resume, progress=not args.quiet)
     except SceneError as exc:
         print(f"vesifem: invalid scene: {exc}", file=sys.stderr)
         return 2
-    try:
-        res = run(scene, out=out, resume=resume, progress=not args.quiet)
+    except MeshError as exc:
+        print(f"vesifem: invalid mesh: {exc}", file=sys.stderr)
+        return 2
     except SimulationError as exc:
         print(f"vesifem: the run stopped: {exc} [{exc.reason}]; outputs and the last "
               f"checkpoint are in {out}", file=sys.stderr)
@@ -57,6 +78,9 @@ def _plot(args) -> int:
     from vesifem.io.plots import plot_diagnostics
 
     out = Path(args.dir)
+    if not (out / "diagnostics.csv").is_file():
+        print(f"vesifem: {out} is not a run directory (no diagnostics.csv)", file=sys.stderr)
+        return 2
     diag = read_diagnostics(out / "diagnostics.csv")
     label = Scene.from_toml(out / "scene.toml").time_label if (out / "scene.toml").exists() \
         else "t"
@@ -73,7 +97,9 @@ def main(argv=None) -> int:
     r.add_argument("scene", nargs="?", help="scene TOML file")
     r.add_argument("--out", help="output directory (default runs/<scene name>)")
     r.add_argument("--resume", help="continue the run in this directory from its checkpoint")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--end", type=float, help="end time (reported units); with --resume, "
+                   "extends a finished run")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
     p = sub.add_parser("plot", help="(re)make the PNG plots of a run directory")
     p.add_argument("dir")
     d = sub.add_parser("demo", help="run the default demo scene (demos/scenes/demo.toml)")
@@ -88,7 +114,7 @@ def main(argv=None) -> int:
         return _run(args)
     if args.cmd == "plot":
         return _plot(args)
-    args.scene, args.resume = str(DEFAULT_DEMO), None
+    args.scene, args.resume, args.end = str(DEFAULT_DEMO), None, None
     return _run(args)
 
 

@@ -10,8 +10,9 @@ fluid; Loop control points with the velocity coefficients). ``dt`` is in simulat
   fixed-point iteration from the Euler predictor until the increment is below
   ``trap_tol`` x |dt v(X_n)| (reported: iterations, last relative increment); more than
   ``trap_maxiter`` iterations raise :class:`SolverError`. The iteration contracts only for
-  dt |∂v/∂X| < 2, so its step limit is that of the explicit schemes (the h³ bending
-  stiffness); its gain is second-order accuracy.
+  dt |∂v/∂X| small, so its step limit scales like the explicit schemes' (the h³ bending
+  stiffness) and is smaller still: measured ≈ 1/6 of Euler's (demos/demo_stability.py, 162
+  and 642 nodes); its gain is second-order accuracy.
 * ``semi-implicit``: bending force linearised at X_n with the discrete bi-Laplacian of the
   current surface and solved implicitly together with the tension constraint
   (:meth:`VesicleModel.solve_semi_implicit`); first order, the step is limited by accuracy,

@@ -13,8 +13,10 @@ For node (or Loop control) points X:
 
   solved by restarted GMRES (scipy) warm-started from the previous γ, to relative residual
   ``gmres_rtol`` (default 1e-8, reported per step). The optional last term (``area_relaxation``
-  α, default 0) relaxes the nodal areas a = M_q 1 toward their initial values a0 (a
-  first-order drift correction of local area).
+  α, default 0; a = M_q 1 the nodal areas, A their sum, A0 the reference area) prescribes the
+  divergence D v = α (A0/A - 1) a: every nodal area grows at the same relative rate, so the
+  *total* area relaxes as dA/dt = α (A0 - A) (a global correction: the nodal areas are not
+  driven back to their own initial values).
 
 A scene builds only what it needs: no wall -> the Oseen kernel only; Ca = 0 -> no background
 flow is evaluated.
@@ -22,21 +24,21 @@ flow is evaluated.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from vesifem.bem import BemOptions, BemSurface
+from vesifem import linalg
+from vesifem.bem import BemOptions
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
+from vesifem.dynamics.semi_implicit import LaggedFactorisation, SaddleSystem
 from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 
 logger = logging.getLogger(__name__)
-
-_GMRES_TOL = "rtol" if "rtol" in inspect.signature(sla.gmres).parameters else "tol"
 
 
 class SolverError(RuntimeError):
@@ -63,7 +65,6 @@ class VelocityField:
     bending_force: np.ndarray
     tension_force: np.ndarray
     state: SurfaceState
-    single_layer: np.ndarray
     gmres_iterations: int
     gmres_residual: float
     timings: dict = field(default_factory=dict)
@@ -75,10 +76,11 @@ class VesicleModel:
     Args:
         operator: bending/mass/divergence operator (:func:`vesifem.make_operator`).
         wall: no-slip wall at y = 0 (Blake kernel) or free space (Oseen kernel).
-        shear_rate: γ̇ = Ca (0: no background flow).
+        shear_rate: γ̇ in 1/simulation time (:func:`vesifem.conventions.shear_rate` from Ca;
+            0: no background flow).
         viscosity: η.
         gmres_rtol: relative residual of the tension solve.
-        area_relaxation: α of the local-area drift correction (0: off).
+        area_relaxation: α (1/simulation time) of the total-area drift correction (0: off).
         bem_options: quadrature options of the single layer.
     """
 
@@ -86,7 +88,7 @@ class VesicleModel:
                  viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400):
         if shear_rate < 0 or not np.isfinite(shear_rate):
-            raise ValueError(f"the shear rate (capillary number) must be >= 0, got {shear_rate}")
+            raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
         self.wall = bool(wall)
         self.shear_rate = float(shear_rate)
@@ -95,14 +97,11 @@ class VesicleModel:
         self.gmres_maxiter = int(gmres_maxiter)
         self.area_relaxation = float(area_relaxation)
         self.bem_options = bem_options or BemOptions()
-        self.is_loop = operator.name == "loop"
-        self.bem = BemSurface.from_loop(operator) if self.is_loop else BemSurface.from_mesh(
-            operator.mesh)
+        self.bem = operator.bem_surface()
+        self.values3 = sp.kron(operator.values_matrix(), sp.eye(3), format="csr")
         self._buffer: np.ndarray | None = None
         self.reference_area: float | None = None
-        self._si_cache: dict | None = None
-        self.refactor_every = 20
-        self.refactor_iterations = 8
+        self.preconditioner = LaggedFactorisation()
 
     # -- pieces --------------------------------------------------------------------------------
     def collocation_points(self, X: np.ndarray) -> np.ndarray:
@@ -138,25 +137,31 @@ class VesicleModel:
 
     # -- the velocity --------------------------------------------------------------------------
     def solve(self, X: np.ndarray, gamma0: np.ndarray | None = None,
-              state: SurfaceState | None = None, G: np.ndarray | None = None) -> VelocityField:
-        """Velocity, tension and forces at points ``X`` (see the module docstring)."""
+              state: SurfaceState | None = None) -> VelocityField:
+        """Velocity, tension and forces at points ``X`` (see the module docstring).
+
+        Args:
+            X: (N, 3) the operator's points.
+            gamma0: (n_t,) warm start of the tension solve.
+            state: the operator evaluated at X, if already known.
+
+        Raises:
+            SolverError: the tension GMRES did not converge.
+        """
         X = np.asarray(X, dtype=np.float64)
         t0 = time.perf_counter()
         if state is None:
             state = self.op.evaluate(X)
         t1 = time.perf_counter()
-        if G is None:
-            G = self.single_layer_matrix(X)
+        G = self.single_layer_matrix(X)
         t2 = time.perf_counter()
         n = self.op.n_nodes
         D = state.divergence
-        mass = state.solver if state.solver._lu is not None or state.solver._diag is not None \
-            else MassSolver(state.mass, method="direct")
+        mass = state.solver if state.solver.is_direct else MassSolver(state.mass, "direct")
         Lsolve = self.op.coefficients_from_values
         xc = self.collocation_points(X)
         u_rhs = self.background(xc).ravel() + G @ state.force.ravel()
-        b = D @ Lsolve(u_rhs.reshape(n, 3)).ravel()
-        b = b - self.area_rhs(X)
+        b = D @ Lsolve(u_rhs.reshape(n, 3)).ravel() - self.area_rhs(X)
 
         def T(g):  # D L⁻¹ G M⁻¹ Dᵀ γ
             mg = mass.solve((D.T @ g).reshape(n, 3))
@@ -165,135 +170,80 @@ class VesicleModel:
         nt = D.shape[0]
         Top = sla.LinearOperator((nt, nt), matvec=T, dtype=np.float64)
         x0 = np.zeros(nt) if gamma0 is None or np.size(gamma0) != nt else np.asarray(gamma0)
-        count = [0]
-
-        def cb(_):
-            count[0] += 1
-
-        bnorm = np.linalg.norm(b)
-        if bnorm == 0.0:
-            gamma = np.zeros(nt)
-            info = 0
-        else:
-            gamma, info = sla.gmres(Top, b, x0=x0, restart=60, maxiter=self.gmres_maxiter,
-                                    atol=0.0, callback=cb, callback_type="pr_norm",
-                                    **{_GMRES_TOL: self.gmres_rtol})
-        res = float(np.linalg.norm(T(gamma) - b) / bnorm) if bnorm > 0 else 0.0
-        if info != 0 or not np.isfinite(res) or res > 10 * self.gmres_rtol:
+        r = linalg.gmres(Top, b, self.gmres_rtol, x0=x0, restart=60, maxiter=self.gmres_maxiter)
+        if not r.converged(self.gmres_rtol):
             raise SolverError(f"the tension solve (GMRES) did not converge: relative residual "
-                              f"{res:.2e} after {count[0]} iterations (tolerance "
+                              f"{r.residual:.2e} after {r.iterations} iterations (tolerance "
                               f"{self.gmres_rtol:.1e})")
+        gamma = r.x
         f_gamma = -mass.solve((D.T @ gamma).reshape(n, 3))
         u = self.background(xc) + (G @ (state.force + f_gamma).ravel()).reshape(n, 3)
         v = Lsolve(u)
         t3 = time.perf_counter()
-        return VelocityField(v, u, gamma, state.force, f_gamma, state, G, count[0], res,
-                             {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2})
+        return VelocityField(v, u, gamma, state.force, f_gamma, state, r.iterations,
+                             r.residual, {"bending": t1 - t0, "bem": t2 - t1,
+                                          "tension": t3 - t2})
 
     # -- semi-implicit step ----------------------------------------------------------------
+    def invalidate_preconditioner(self) -> None:
+        """Make the next semi-implicit step refactorise its preconditioner."""
+        self.preconditioner.invalidate()
+
     def solve_semi_implicit(self, X: np.ndarray, dt: float,
                             gamma0: np.ndarray | None = None) -> VelocityField:
         """Velocity of the semi-implicit step X_{n+1} = X_n + dt v (see
-        :mod:`vesifem.dynamics.integrators`): the bending force is linearised at X_n,
+        :mod:`vesifem.dynamics.integrators` and :mod:`vesifem.dynamics.semi_implicit`).
 
-            f^κ(X_n + dt v) ≈ f^κ(X_n) - dt κ B v,   B = M⁻¹K M⁻¹K (per component),
+        The bending force is linearised at X_n with B = M⁻¹K M⁻¹K, M the operator's own mass
+        matrix (``SurfaceState.mass``: consistent for loop, fem-p1 and fem-p2, lumped for
+        fem-p1-lumped; for Loop it must be the consistent one: a lumped M misses the
+        high-frequency stiffness of the smooth basis on mesh-scale modes, which then blow up).
+        The saddle system is solved by GMRES (matrix-free: one dense G product and a few
+        sparse solves per iteration) preconditioned with the dense LU of the same system at an
+        earlier step (:class:`~vesifem.dynamics.semi_implicit.LaggedFactorisation`). The
+        returned ``velocity`` is v, ``bending_force`` f^κ(X_n) and ``collocation_velocity``
+        v∞ + G(f^κ(X_n) - dt κ B v + f^γ).
 
-        K the Laplace-Beltrami stiffness and M the operator's own mass matrix of the current
-        surface (the consistent one: a lumped M misses the high-frequency stiffness of smooth
-        bases - Loop's consistent mass is far smaller than its lumped one on mesh-scale modes -
-        and those modes then blow up), and (v, γ) solve the saddle system
-
-            (L + dt κ G B) v + G M⁻¹Dᵀ γ = v∞ + G f^κ,    D v = 0.
-
-        It is solved by GMRES (matrix-free: one dense G product and a few sparse solves per
-        iteration) preconditioned with the dense LU factorisation of the same system at an
-        earlier step; the factorisation (O(N³), a few seconds at 642 nodes) is rebuilt when dt
-        changes, every ``refactor_every`` steps, or when GMRES needs more than
-        ``refactor_iterations`` iterations.
+        Raises:
+            SolverError: GMRES did not converge, even with a fresh factorisation.
         """
-        import scipy.linalg as sla_dense
-        import scipy.sparse as sp
-
         X = np.asarray(X, dtype=np.float64)
         t0 = time.perf_counter()
-        op = self.op
-        state = op.evaluate(X)
-        K = op.stiffness(X).tocsr()
-        M = state.mass
-        mass = MassSolver(M, method="direct")
+        state = self.op.evaluate(X)
+        K = self.op.stiffness(X).tocsr()
+        mass = MassSolver(state.mass, method="direct")
         t1 = time.perf_counter()
         G = self.single_layer_matrix(X)
         t2 = time.perf_counter()
-        n = op.n_nodes
-        D = state.divergence.tocsr()
-        nt = D.shape[0]
-        kappa = op.kappa
-        L3 = (sp.kron(getattr(op, "L"), sp.eye(3), format="csr") if self.is_loop
-              else sp.eye(3 * n, format="csr"))
+        system = SaddleSystem(G, K, mass, state.divergence.tocsr(), self.values3,
+                              dt * self.op.kappa)
         xc = self.collocation_points(X)
-        rhs_u = self.background(xc).ravel() + G @ state.force.ravel()
-        rhs_d = self.area_rhs(X)
-        rhs = np.concatenate([rhs_u, rhs_d])
-
-        def bilap(v):  # (N, 3) -> M⁻¹K M⁻¹K v
-            return mass.solve(K @ mass.solve(K @ v))
-
-        def matvec(z):
-            v = z[: 3 * n].reshape(n, 3)
-            g = z[3 * n:]
-            top = (L3 @ z[: 3 * n] + (dt * kappa) * (G @ bilap(v).ravel())
-                   + G @ mass.solve((D.T @ g).reshape(n, 3)).ravel())
-            return np.concatenate([top, D @ z[: 3 * n]])
-
-        cache: dict | None = self._si_cache
-        fresh = (cache is None or cache["dt"] != dt or cache["n"] != n
-                 or cache["age"] >= self.refactor_every)
-        if fresh:
-            Y = mass.solve(K.toarray())  # M⁻¹K, dense (N, N)
-            Bs = Y @ Y
-            A = np.empty((3 * n, 3 * n))
-            for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
-                # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
-                A[:, comp::3] = (dt * kappa) * (np.ascontiguousarray(G[:, comp::3]) @ Bs)
-            A += L3.toarray()
-            DT = D.T.tocsr()
-            MinvDT = np.empty((3 * n, nt))
-            for k in range(3):
-                MinvDT[k::3] = mass.solve(DT[k::3].toarray())
-            Ksys = np.block([[A, G @ MinvDT], [D.toarray(), np.zeros((nt, nt))]])
-            cache = {"lu": sla_dense.lu_factor(Ksys, check_finite=True), "dt": dt, "n": n,
-                     "age": 0}
-            self._si_cache = cache
-        assert cache is not None
-        lu = cache["lu"]
-        P = sla.LinearOperator((3 * n + nt,) * 2, dtype=np.float64,
-                               matvec=lambda r: sla_dense.lu_solve(lu, r))
-        Aop = sla.LinearOperator((3 * n + nt,) * 2, dtype=np.float64, matvec=matvec)
-        x0 = P @ rhs
-        count = [0]
-
-        def cb(_):
-            count[0] += 1
-
-        sol, info = sla.gmres(Aop, rhs, x0=x0, M=P, restart=40, maxiter=10, atol=0.0,
-                              callback=cb, callback_type="pr_norm",
-                              **{_GMRES_TOL: self.gmres_rtol})
-        res = float(np.linalg.norm(matvec(sol) - rhs)) / max(float(np.linalg.norm(rhs)), 1e-300)
-        if info != 0 or not np.isfinite(res) or res > 10 * self.gmres_rtol:
-            if not fresh:  # a stale factorisation: rebuild it once and retry
-                cache["age"] = self.refactor_every
-                return self.solve_semi_implicit(X, dt, gamma0)
-            raise SolverError(f"the semi-implicit solve did not converge: relative residual "
-                              f"{res:.2e} after {count[0]} GMRES iterations")
-        cache["age"] += 1
-        if count[0] > self.refactor_iterations:
-            cache["age"] = self.refactor_every
-        v = sol[: 3 * n].reshape(n, 3)
-        gamma = sol[3 * n:]
-        f_gamma = -mass.solve((D.T @ gamma).reshape(n, 3))
-        f_bend_new = state.force - dt * kappa * bilap(v)
-        u = self.background(xc) + (G @ (f_bend_new + f_gamma).ravel()).reshape(n, 3)
+        rhs = np.concatenate([self.background(xc).ravel() + G @ state.force.ravel(),
+                              self.area_rhs(X)])
+        r, fresh = self._solve_saddle(system, rhs, dt)
+        v, gamma = system.split(r.x)
+        f_gamma = system.tension_force(gamma)
+        f_bend_new = state.force - system.dt_kappa * system.bilaplacian(v)
+        u = self.background(xc) + (G @ (f_bend_new + f_gamma).ravel()).reshape(-1, 3)
         t3 = time.perf_counter()
-        return VelocityField(v, u, gamma, state.force, f_gamma, state, G, count[0], res,
+        return VelocityField(v.copy(), u, gamma.copy(), state.force, f_gamma, state,
+                             r.iterations, r.residual,
                              {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2,
                               "factorised": float(fresh)})
+
+    def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray,
+                      dt: float) -> tuple[linalg.KrylovResult, bool]:
+        """GMRES on the saddle system; a stale factorisation that fails is rebuilt once."""
+        pre = self.preconditioner
+        key = (dt, system.n)
+        P, fresh = pre.preconditioner(system, key)
+        r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P, restart=40,
+                         maxiter=10)
+        if not r.converged(self.gmres_rtol) and not fresh:
+            pre.invalidate()
+            return self._solve_saddle(system, rhs, dt)
+        if not r.converged(self.gmres_rtol):
+            raise SolverError(f"the semi-implicit solve did not converge: relative residual "
+                              f"{r.residual:.2e} after {r.iterations} GMRES iterations")
+        pre.record(r.iterations)
+        return r, fresh

@@ -8,15 +8,20 @@
   at second order; tests check area, volume and shape measures). Flat meshes only in scenes:
   on 6-node meshes the vertices move at the accuracy of the vertex mesh, which would spoil the
   P2 geometry (measured), so scenes refuse it for fem-p2.
-* :func:`volume_correction` restores the enclosed volume by a uniform normal displacement
-  δ = (V0 - V)/A (one Newton step of V(X + δn) = V0).
+* :func:`project_area_volume` restores the total area and/or the enclosed volume exactly (to
+  1e-12): the smallest displacement of the surface points onto {A = A0, V = V0}, by Newton
+  steps along the area and volume gradients. The drift it removes is the discretisation error
+  of the inextensibility and incompressibility constraints (first order in dt for the area,
+  the collocated single layer's spatial error for the volume); left alone, the total area
+  settles at an offset of (drift rate)/α under the area relaxation of the tension solve
+  (measured: -1.9e-3 in the relaxation of a 162-node oblate vesicle with α = 10).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from vesifem.geometry.mesh import SurfaceMesh
+from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
 
 def vertex_normals(P: np.ndarray, triangles: np.ndarray, n_points: int) -> np.ndarray:
@@ -79,19 +84,78 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     drop = un * (beta * beta) * (t**2).sum(axis=1) / ell2
     Y = X + beta * t + drop[:, None] * nv
     if mesh.order == 2:
-        tri = np.asarray(mesh.triangles)
-        for k, (i, j) in enumerate(((0, 1), (1, 2), (2, 0))):
-            m = tri[:, 3 + k]
-            nm = nv[tri[:, i]] + nv[tri[:, j]]
-            nm /= np.linalg.norm(nm, axis=1)[:, None]
-            o = X[m] - 0.5 * (X[tri[:, i]] + X[tri[:, j]])
-            on = np.einsum("ij,ij->i", o, nm)
-            Y[m] = (0.5 * (Y[tri[:, i]] + Y[tri[:, j]]) + on[:, None] * nm
-                    + (1.0 - beta) * (o - on[:, None] * nm))
+        m, i, j = edge_node_parents(mesh.triangles)
+        nm = nv[i] + nv[j]
+        nm /= np.linalg.norm(nm, axis=1)[:, None]
+        o = X[m] - 0.5 * (X[i] + X[j])
+        on = np.einsum("ij,ij->i", o, nm)
+        Y[m] = (0.5 * (Y[i] + Y[j]) + on[:, None] * nm
+                + (1.0 - beta) * (o - on[:, None] * nm))
     return Y
 
 
-def volume_correction(X: np.ndarray, normals: np.ndarray, volume: float, area: float,
-                      volume0: float) -> np.ndarray:
-    """X + δ n with δ = (V0 - V)/A."""
-    return X + ((volume0 - volume) / area) * normals
+def flat_triangles(triangles: np.ndarray) -> np.ndarray:
+    """(T', 3) flat triangles through the nodes: the triangles themselves (3-node), or each
+    6-node triangle split at its edge nodes into four."""
+    tri = np.asarray(triangles)
+    if tri.shape[1] == 3:
+        return tri
+    return np.concatenate([tri[:, [0, 3, 5]], tri[:, [3, 1, 4]], tri[:, [5, 4, 2]],
+                           tri[:, [3, 4, 5]]])
+
+
+def area_volume_gradients(P: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """∂A/∂P and ∂V/∂P (N, 3) of the flat triangulation ``flat`` (T, 3) through points P:
+    ∂a/∂p0 = ½ (p1 - p2) × n̂ and ∂V/∂p0 = (p1 × p2)/6 per triangle, cyclically."""
+    p0, p1, p2 = P[flat[:, 0]], P[flat[:, 1]], P[flat[:, 2]]
+    n = np.cross(p1 - p0, p2 - p0)
+    nh = n / np.linalg.norm(n, axis=1)[:, None]
+    gA = np.zeros_like(P)
+    gV = np.zeros_like(P)
+    for k, (a, b, c) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
+        np.add.at(gA, flat[:, k], 0.5 * np.cross(b - c, nh))
+        np.add.at(gV, flat[:, k], np.cross(b, c) / 6.0)
+    return gA, gV
+
+
+def project_area_volume(P: np.ndarray, triangles: np.ndarray, area0: float | None,
+                        volume0: float | None, rtol: float = 1e-12,
+                        max_iterations: int = 15) -> np.ndarray:
+    """The surface points moved by the smallest displacement that restores the total area
+    (if ``area0`` is given) and the enclosed volume (if ``volume0`` is given).
+
+    Newton steps δP = Σ_c λ_c g_c along the gradients g_c of the constraints, with the
+    (at most 2 × 2) system (g_c·g_d) λ = r for the residuals r = (A0 - A, V0 - V); A and V
+    are measured on the actual (flat or curved) triangles, the gradients on
+    :func:`flat_triangles` (exact for flat meshes, a close approximation for 6-node ones, where
+    the iteration then converges linearly).
+
+    Args:
+        P: (N, 3) surface points.
+        triangles: (T, 3) or (T, 6).
+        area0, volume0: the targets (None: that constraint is not imposed).
+        rtol: stop when every relative residual is below it.
+        max_iterations: Newton steps at most.
+    """
+    from vesifem.geometry import area_volume
+
+    P = np.array(P, dtype=np.float64)
+    flat = flat_triangles(triangles)
+    for _ in range(max_iterations):
+        A, V = area_volume(P, triangles)
+        res, grads, scale = [], [], []
+        gA, gV = area_volume_gradients(P, flat)
+        if area0 is not None:
+            res.append(area0 - A)
+            grads.append(gA)
+            scale.append(area0)
+        if volume0 is not None:
+            res.append(volume0 - V)
+            grads.append(gV)
+            scale.append(volume0)
+        if not res or max(abs(r) / s for r, s in zip(res, scale)) < rtol:
+            break
+        Gm = np.array([[np.vdot(a, b) for b in grads] for a in grads])
+        lam = np.linalg.solve(Gm, np.array(res))
+        P = P + sum(lc * g for lc, g in zip(lam, grads))
+    return P

@@ -16,8 +16,10 @@ Example (demos/scenes/wall_shear.toml)::
     ca = 2.0                 # capillary number = shear rate γ̇
 
     area_relaxation = 10.0   # total-area drift correction rate (1/simulation time), 0 = off
-    volume_correction = true # restore the volume by a normal displacement after each step
-    regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off
+    area_correction = true   # restore the total area after each step (smallest displacement)
+    volume_correction = true # restore the volume after each step (smallest displacement)
+    regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off;
+                             # regularize × dt (the fraction moved per step) must be <= 0.5
 
     [time]
     integrator = "semi-implicit"   # "euler", "rk2", "trapezoidal", "semi-implicit"
@@ -31,21 +33,29 @@ Example (demos/scenes/wall_shear.toml)::
     [stop]
     energy_rate = 0.0        # stop when |dE/dt| / E falls below this (relaxations), 0 = off
 
-Units are those of :mod:`vesifem.conventions` (R0 = η = κ = 1); the reported time is γ̇t for
-Ca > 0 and t for Ca = 0.
+Units are those of :mod:`vesifem.conventions` (R0 = 1; η = ``viscosity`` and κ = ``kappa``,
+default 1): ``ca`` is the capillary number Ca = ηγ̇R0³/κ, from which the shear rate
+γ̇ = Ca κ/η is derived; the reported time is γ̇t for Ca > 0 and tκ/η for Ca = 0. ``end``,
+``every`` and ``checkpoint_every`` should be multiples of ``dt`` (they are rounded to whole
+steps, with a logged warning where that changes them).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomllib
 
+from vesifem import conventions
 from vesifem.dynamics.integrators import INTEGRATORS
 from vesifem.operators import available_operators
+
+logger = logging.getLogger(__name__)
 
 
 class SceneError(ValueError):
@@ -73,6 +83,7 @@ class ModelSpec:
     viscosity: float = 1.0
     gmres_rtol: float = 1e-8
     area_relaxation: float = 0.0
+    area_correction: bool = False
     volume_correction: bool = False
     regularize: float = 0.0
 
@@ -178,7 +189,16 @@ class Scene:
         return "\n".join(lines)
 
     # -- checks ------------------------------------------------------------------------------
+    def _check_finite(self) -> None:
+        for sec in ("shape", "model", "time", "output", "stop"):
+            for f in dataclasses.fields(getattr(self, sec)):
+                v = getattr(getattr(self, sec), f.name)
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise SceneError(f"[{sec}] {f.name} must be a finite number, got {v}")
+
     def validate(self) -> None:
+        """Raise :class:`SceneError` naming the first invalid field (cheap: nothing is built)."""
+        self._check_finite()
         s, m, t, o, st = self.shape, self.model, self.time, self.output, self.stop
         if s.kind not in ("oblate", "prolate", "file"):
             raise SceneError(f"[shape] kind must be oblate, prolate or file, got {s.kind!r}")
@@ -200,12 +220,19 @@ class Scene:
             raise SceneError(f"[model] ca (capillary number) must be >= 0, got {m.ca}")
         if m.kappa <= 0 or m.viscosity <= 0:
             raise SceneError("[model] kappa and viscosity must be > 0")
+        if not 0 < m.gmres_rtol < 1:
+            raise SceneError(f"[model] gmres_rtol must lie in (0, 1), got {m.gmres_rtol}")
         if m.area_relaxation < 0 or m.regularize < 0:
             raise SceneError("[model] area_relaxation and regularize must be >= 0")
         if m.regularize > 0 and m.operator == "fem-p2":
             raise SceneError("[model] regularize > 0 is not available for fem-p2: the umbrella "
                              "smoothing of the vertices is only as accurate as the vertex mesh "
                              "and would spoil the P2 geometry")
+        for what, dt in (("[time] dt", t.dt), ("[shape] relax_dt", self.relax_dt_reported)):
+            if m.regularize * dt > 0.5:
+                raise SceneError(f"[model] regularize = {m.regularize:g} with {what} = {dt:g} "
+                                 f"moves the mesh by a fraction {m.regularize * dt:g} > 0.5 of "
+                                 "its umbrella vector per step: lower regularize or the step")
         if m.wall and m.height <= 0:
             raise SceneError(f"[model] height must be > 0 above the wall, got {m.height}")
         if t.integrator not in INTEGRATORS:
@@ -213,20 +240,55 @@ class Scene:
                              f"{t.integrator!r}")
         if not (t.dt > 0 and t.end > 0 and t.dt <= t.end):
             raise SceneError(f"[time] need 0 < dt <= end, got dt = {t.dt}, end = {t.end}")
+        if t.trap_tol <= 0 or t.trap_maxiter < 1:
+            raise SceneError("[time] trap_tol must be > 0 and trap_maxiter >= 1")
         if o.every <= 0 or o.checkpoint_every <= 0:
             raise SceneError("[output] every and checkpoint_every must be > 0")
         if st.area_tol <= 0 or st.volume_tol <= 0 or st.min_gap < 0:
             raise SceneError("[stop] area_tol, volume_tol must be > 0 and min_gap >= 0")
+        if st.energy_rate < 0 or st.max_velocity <= 0:
+            raise SceneError("[stop] energy_rate must be >= 0 and max_velocity > 0")
 
-    # -- units -------------------------------------------------------------------------------
+    def with_end(self, end: float) -> Scene:
+        """The same scene with another end time (reported units)."""
+        return dataclasses.replace(self, time=dataclasses.replace(self.time, end=float(end)))
+
+    def same_except_end(self, other: Scene) -> bool:
+        """True if ``other`` differs from this scene at most in [time] end (and its name)."""
+        a, b = self.to_dict(), other.to_dict()
+        for d in (a, b):
+            d["time"].pop("end")
+            d.pop("name")
+        return a == b
+
+    # -- units and step counts ---------------------------------------------------------------
+    @property
+    def shear_rate(self) -> float:
+        """γ̇ = Ca κ/η (1/simulation time; R0 = 1)."""
+        return conventions.shear_rate(self.model.ca, self.model.kappa, self.model.viscosity)
+
     @property
     def time_scale(self) -> float:
-        """Reported time per simulation time: γ̇ = Ca for sheared scenes, 1 for Ca = 0."""
-        return self.model.ca if self.model.ca > 0 else 1.0
+        """Reported time per simulation time: γ̇ for sheared scenes, κ/η for Ca = 0."""
+        return conventions.time_scale(self.model.ca, self.model.kappa, self.model.viscosity)
 
     @property
     def time_label(self) -> str:
         return "γ̇t" if self.model.ca > 0 else "t"
+
+    @property
+    def relax_dt_reported(self) -> float:
+        """The relaxation step in reported units of a Ca = 0 run (relax_dt × κ/η)."""
+        return self.shape.relax_dt * self.model.kappa / self.model.viscosity
+
+    def steps(self, interval: float, what: str) -> int:
+        """Whole steps of ``dt`` in ``interval`` (reported units), at least 1; a logged
+        warning names ``what`` if it is not a multiple of dt."""
+        n = max(1, round(interval / self.time.dt))
+        if abs(n * self.time.dt - interval) > 1e-9 * max(interval, self.time.dt):
+            logger.warning("%s = %g is not a multiple of dt = %g: using %d steps (%g)", what,
+                           interval, self.time.dt, n, n * self.time.dt)
+        return n
 
     def resolve(self, path: str) -> Path:
         p = Path(path)

@@ -346,3 +346,24 @@ def _check_edge_nodes(tri: np.ndarray, inv: np.ndarray) -> None:
         )
     if np.unique(mid).size != pairs.shape[0]:
         raise MeshError("order-2 triangles: an edge node is shared by two different edges")
+
+
+#: The edges (vertex pair) of the edge nodes 3, 4, 5 of a 6-node triangle (gmsh node order).
+EDGE_NODE_VERTICES = ((0, 1), (1, 2), (2, 0))
+
+
+def edge_node_parents(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For 6-node triangles (T, 6): every edge node with the two vertices of its edge.
+
+    Returns:
+        (node, i, j), each (3T,) int64: edge node ``node[k]`` lies on the edge (i[k], j[k]).
+        Shared edges appear twice (once per triangle, possibly with i and j swapped); the
+        quantities built from them here are symmetric in i and j.
+    """
+    tri = np.asarray(triangles)
+    if tri.shape[1] != 6:
+        raise MeshError(f"edge nodes need 6-node triangles, got {tri.shape[1]} nodes each")
+    node = np.concatenate([tri[:, 3 + k] for k in range(3)])
+    i = np.concatenate([tri[:, a] for a, _ in EDGE_NODE_VERTICES])
+    j = np.concatenate([tri[:, b] for _, b in EDGE_NODE_VERTICES])
+    return node, i, j

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 from pathlib import Path
 
 import meshio
 import numpy as np
 
-from vesifem.geometry.mesh import SurfaceMesh
+from vesifem.geometry.mesh import MeshError, SurfaceMesh
 
 _CELL_TYPE = {3: "triangle", 6: "triangle6"}  # meshio's triangle6 node order is gmsh's
 
@@ -43,13 +45,34 @@ def write_mesh(path, mesh: SurfaceMesh, point_data: dict[str, np.ndarray] | None
     return path
 
 
+def _meshio_read(path: Path) -> meshio.Mesh:
+    """meshio.read, with its failures as MeshError: for a file it cannot parse, meshio prints
+    to stdout/stderr and calls sys.exit(1) (5.x); both are captured here."""
+    if not path.is_file():
+        raise MeshError(f"{path}: no such file")
+    text = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(text), contextlib.redirect_stderr(text):
+            return meshio.read(path)
+    except SystemExit:
+        raise MeshError(f"{path}: cannot read it as a mesh") from None
+    except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... by format
+        raise MeshError(f"{path}: cannot read it as a mesh ({type(exc).__name__}: {exc})") \
+            from None
+
+
 def read_mesh(path) -> tuple[SurfaceMesh, dict[str, np.ndarray]]:
-    """Read a surface mesh and its point data; the triangles are validated by SurfaceMesh."""
-    m = meshio.read(Path(path))
+    """Read a surface mesh and its point data; the triangles are validated by SurfaceMesh.
+
+    Raises:
+        MeshError: no such file, not a mesh, not exactly one block of 3- or 6-node triangles,
+            or triangles that do not make a valid closed surface.
+    """
+    m = _meshio_read(Path(path))
     blocks = [c for c in m.cells if c.type in ("triangle", "triangle6")]
     if len(blocks) != 1:
-        raise ValueError(f"{path}: expected one block of triangles, found "
-                         f"{[c.type for c in m.cells]}")
+        raise MeshError(f"{path}: expected one block of triangles, found "
+                        f"{[c.type for c in m.cells]}")
     tri = np.asarray(blocks[0].data, dtype=np.int64)
     used = np.unique(tri)
     pts = np.asarray(m.points, dtype=np.float64)

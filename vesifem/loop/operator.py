@@ -136,6 +136,21 @@ class LoopOperator(SurfaceOperator):
     def coefficients_from_values(self, values: np.ndarray) -> np.ndarray:
         return self._L_lu.solve(np.asarray(values, dtype=np.float64))
 
+    def values_matrix(self) -> sp.csr_matrix:
+        """The limit matrix L: values at the limit vertices = L × coefficients."""
+        return self.L
+
+    def tension_at_nodes(self, gamma: np.ndarray) -> np.ndarray:
+        """Values of the tension field (Loop coefficients γ) at the limit vertices."""
+        return self.values_at_nodes(gamma)
+
+    def bem_surface(self):
+        """Loop elements for the single layer: density dofs are the Loop coefficients,
+        collocation points the limit positions of the control vertices."""
+        from vesifem.bem import BemSurface
+
+        return BemSurface.from_loop(self.elements, self.L)
+
     def quadrature_points(self, points):
         """Positions (Q, 3), area weights (Q,), normals (Q, 3), H and K (Q,) at the
         quadrature points of the limit surface."""

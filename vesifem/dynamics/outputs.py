@@ -1,0 +1,262 @@
+"""What a run writes: diagnostics rows, VTU frames, checkpoints, the summary, progress.
+
+* ``diagnostics.csv`` - one row per output step (appended and fsynced row by row);
+* ``frames/frame_NNNNNNN.vtu`` + ``vesicle.vtu.series`` - the shape at an output step with the
+  fields *of that shape* (tension, forces, velocity);
+* ``checkpoint.npz`` - the state and the run's history at a checkpoint step, replaced
+  atomically;
+* ``summary.json`` - scene, status, fault, transition time, timings, provenance.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vesifem.dynamics.scene import Scene
+from vesifem.dynamics.state import VesicleState
+from vesifem.geometry.mesh import SurfaceMesh
+from vesifem.io.tables import read_csv
+
+logger = logging.getLogger(__name__)
+
+COLUMNS = ["t", "step", "area", "volume", "reduced_volume", "energy", "L1", "L2", "L3", "beta",
+           "theta", "taylor_dxy", "height", "lift_velocity", "area_drift", "volume_drift",
+           "min_angle_deg", "edge_ratio", "gmres_iterations", "solver_residual", "step_seconds",
+           "bending_s", "bem_s", "tension_s", "io_s"]
+
+
+def atomic_write(path: Path, data: bytes | str) -> None:
+    """Write to a temporary name, fsync, rename: a reader never sees a partial file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    mode = "wb" if isinstance(data, bytes) else "w"
+    with open(tmp, mode) as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def read_diagnostics(path) -> dict:
+    """diagnostics.csv as a dict of float arrays."""
+    rows = read_csv(path)
+    return {c: np.array([float(r[c]) if r[c] not in ("", "None") else np.nan for r in rows])
+            for c in COLUMNS}
+
+
+def transition_time(t: np.ndarray, beta: np.ndarray) -> float | None:
+    """First time β crosses 0 from below (linear interpolation), or None."""
+    t, beta = np.asarray(t, float), np.asarray(beta, float)
+    idx = np.flatnonzero((beta[:-1] < 0) & (beta[1:] >= 0))
+    if idx.size == 0:
+        return None
+    i = idx[0]
+    return float(t[i] - beta[i] * (t[i + 1] - t[i]) / (beta[i + 1] - beta[i]))
+
+
+# -- checkpoints -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class History:
+    """What the run carries besides the state: references and the last output row's values
+    (simulation quantities in reported units)."""
+
+    area0: float
+    volume0: float
+    h_prev: float
+    t_prev: float
+    e_prev: float
+    reference_area: float
+
+
+def save_checkpoint(path: Path, state: VesicleState, history: History) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
+             **asdict(history))
+    atomic_write(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path) -> tuple[VesicleState, History]:
+    with np.load(path, allow_pickle=False) as ck:
+        state = VesicleState(ck["points"], ck["tension"], float(ck["t"]), int(ck["step"]))
+        history = History(**{k: float(ck[k]) for k in History.__dataclass_fields__})
+    return state, history
+
+
+# -- rows and frames ---------------------------------------------------------------------------
+
+
+class Writer:
+    """Diagnostics rows and VTU frames of one run directory.
+
+    On resume from checkpoint step ``resume_step``, the rows and frames written after it (and
+    an off-cadence final row of an earlier, shorter run) are dropped: the resumed run writes
+    them again, as an uninterrupted run would.
+
+    Args:
+        out: the run directory.
+        scene: the scene (written as scene.toml).
+        mesh: the surface mesh topology (frames).
+        out_every: output cadence in steps.
+        resume_step: the checkpoint step of a resumed run, None for a fresh one.
+    """
+
+    def __init__(self, out: Path, scene: Scene, mesh: SurfaceMesh, out_every: int,
+                 resume_step: int | None):
+        self.out = out
+        self.mesh = mesh
+        (out / "frames").mkdir(parents=True, exist_ok=True)
+        self.csv_path = out / "diagnostics.csv"
+        self.series_path = out / "vesicle.vtu.series"
+        self.frames: list[dict] = []
+        keep: list[dict] = []
+        if resume_step is not None:
+            def kept(step: int) -> bool:
+                return step <= resume_step and step % out_every == 0
+
+            keep = [r for r in read_csv(self.csv_path) if kept(int(float(r["step"])))]
+            if self.series_path.exists():
+                s = json.loads(self.series_path.read_text())
+                self.frames = [fr for fr in s.get("files", []) if kept(fr["step"])]
+        with open(self.csv_path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(keep)
+        atomic_write(out / "scene.toml", scene.to_toml())
+
+    def row(self, row: dict) -> None:
+        with open(self.csv_path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=COLUMNS).writerow(row)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def frame(self, step: int, t: float, P: np.ndarray, data: dict) -> None:
+        from vesifem.io import write_mesh
+
+        name = f"frames/frame_{step:07d}.vtu"
+        write_mesh(self.out / name, self.mesh.with_points(P), data)
+        self.frames = sorted([fr for fr in self.frames if fr["step"] != step]
+                             + [{"name": name, "time": t, "step": step}],
+                             key=lambda fr: fr["step"])
+        series = {"file-series-version": "1.0", "files": self.frames}
+        atomic_write(self.series_path, json.dumps(series, indent=1))
+
+
+# -- provenance --------------------------------------------------------------------------------
+
+
+def versions() -> dict:
+    import numba
+    import scipy
+
+    import vesifem
+
+    out = {"vesifem": vesifem.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+           "numba": numba.__version__}
+    try:
+        import dolfinx
+
+        out["dolfinx"] = dolfinx.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    return out
+
+
+def git_commit() -> str | None:
+    """The commit of the vesifem source tree (with '+dirty' for local changes), or None."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def thread_counts() -> dict:
+    """numba's thread count, the BLAS pools (threadpoolctl, where installed) and the
+    environment variables that set them."""
+    import numba
+
+    out: dict = {"numba": numba.get_num_threads(), "cpu_count": os.cpu_count()}
+    try:
+        from threadpoolctl import threadpool_info
+
+        out["blas"] = [{k: p.get(k) for k in ("internal_api", "num_threads", "version")}
+                       for p in threadpool_info()]
+    except ImportError:  # pragma: no cover
+        pass
+    out["environment"] = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                     "NUMBA_NUM_THREADS", "MKL_NUM_THREADS")
+                          if k in os.environ}
+    return out
+
+
+def provenance(bem_options) -> dict:
+    return {"git_commit": git_commit(), "command": [sys.executable, *sys.argv],
+            "threads": thread_counts(), "bem_options": asdict(bem_options)}
+
+
+# -- progress ----------------------------------------------------------------------------------
+
+
+class Progress:
+    """A tqdm bar on a terminal; elsewhere (a log file, CI) one plain line per tenth of the
+    run on stderr.
+
+    Args:
+        total: steps of the run.
+        initial: steps already done (resume).
+        desc: the scene's name.
+        enabled: False prints nothing.
+        stream: where to write (stderr).
+    """
+
+    def __init__(self, total: int, initial: int, desc: str, enabled: bool = True,
+                 stream=None):
+        self.stream = stream or sys.stderr
+        self.total, self.done, self.initial, self.desc = total, initial, initial, desc
+        self.enabled = enabled
+        self.bar = None
+        self.postfix: dict = {}
+        self.t0 = time.perf_counter()
+        self.next_line = initial + max(1, total // 10)
+        if enabled and self.stream.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True,
+                            desc=desc, file=self.stream)
+
+    def update(self, **postfix) -> None:
+        self.done += 1
+        self.postfix.update(postfix)
+        if self.bar is not None:
+            self.bar.update(1)
+            if postfix:
+                self.bar.set_postfix(**postfix)
+        elif self.enabled and (self.done >= self.next_line or self.done == self.total):
+            rate = (time.perf_counter() - self.t0) / max(1, self.done - self.initial)
+            extra = " ".join(f"{k}={v}" for k, v in self.postfix.items())
+            print(f"{self.desc}: step {self.done}/{self.total} {extra} ({rate:.2f} s/step "
+                  "in this process)", file=self.stream, flush=True)
+            self.next_line = self.done + max(1, self.total // 10)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

@@ -1,0 +1,232 @@
+"""Everything before the first step: checks of the inputs, the initial mesh and operator, the
+Ca = 0 relaxation and the placement above the wall.
+
+The cheap checks come first (:func:`check_memory` from the node count, :func:`check_placement`
+on the unrelaxed shape), so that a scene that cannot run is refused with one line before any
+heavy work.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+from vesifem.conventions import WALL_AXIS
+from vesifem.dynamics.model import VesicleModel
+from vesifem.dynamics.monitor import Monitor, SimulationError, face_normals
+from vesifem.dynamics.scene import Scene, SceneError
+from vesifem.dynamics.state import VesicleState
+from vesifem.dynamics.stepper import Corrections, Stepper
+from vesifem.geometry import area_volume, measures, spheroid_for_reduced_volume
+from vesifem.geometry.mesh import MeshError, SurfaceMesh
+
+logger = logging.getLogger(__name__)
+
+
+class ResourceError(SceneError):
+    """The scene needs more memory than the machine has (the message gives both)."""
+
+
+# -- memory ------------------------------------------------------------------------------------
+
+
+def icosahedral_nodes(level: int) -> int:
+    """Nodes of the level-``level`` icosahedral meshes of the scenes (also the P2 meshes of one
+    level less plus their edge nodes): 10·4^level + 2."""
+    return 10 * 4**level + 2
+
+
+def memory_estimate(n_nodes: int, n_tension: int, integrator: str) -> int:
+    """Peak bytes of a run's dense linear algebra (the dense single-layer backend).
+
+    Every scheme keeps the (3N)² single-layer matrix (72 N² bytes). The semi-implicit
+    preconditioner also builds, transiently, the (3N)² bending block and the strided copies of
+    G (~112 N² bytes), and the dense saddle matrix of size (3N + n_t)² with its LU
+    factorisation (2 × 8 (3N + n_t)² bytes). 0.5 GB is added for everything else (operators,
+    DOLFINx, numba).
+    """
+    n, nt = int(n_nodes), int(n_tension)
+    total = 72 * n * n + 500 * 2**20
+    if integrator == "semi-implicit":
+        total += 112 * n * n + 16 * (3 * n + nt) ** 2
+    return total
+
+
+def available_memory() -> int:
+    """Bytes available to a new allocation (MemAvailable of /proc/meminfo, else physical)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(scene: Scene, n_nodes: int, n_tension: int | None = None) -> None:
+    """Refuse a scene whose dense solves would not fit in the available memory."""
+    nt = n_nodes if n_tension is None else n_tension
+    need = memory_estimate(n_nodes, nt, scene.time.integrator)
+    have = available_memory()
+    if need > have:
+        raise ResourceError(
+            f"{n_nodes} nodes with the {scene.time.integrator} integrator need about "
+            f"{need / 2**30:.1f} GiB (dense single layer"
+            f"{' and saddle-system LU' if scene.time.integrator == 'semi-implicit' else ''}), "
+            f"but only {have / 2**30:.1f} GiB is available: use a lower [shape] level"
+            + (" or an explicit integrator" if scene.time.integrator == "semi-implicit" else ""))
+
+
+# -- the initial surface -----------------------------------------------------------------------
+
+
+def _stretch_preserving(mesh: SurfaceMesh, eps: float) -> np.ndarray:
+    """Points stretched by 1 + eps along x, with y and z scaled to keep area and volume."""
+    from scipy.optimize import fsolve
+
+    P = np.asarray(mesh.points)
+    c = P.mean(axis=0)
+    A0, V0 = area_volume(P, mesh.triangles)
+
+    def res(s):
+        Q = c + (P - c) * np.array([1 + eps, s[0], s[1]])
+        A, V = area_volume(Q, mesh.triangles)
+        return [A / A0 - 1, V / V0 - 1]
+
+    s, _, ok, msg = fsolve(res, [1 - eps / 2, 1 - eps / 2], full_output=True, xtol=1e-13)
+    if ok != 1 or np.abs(res(s)).max() > 1e-10:
+        raise SceneError(f"[shape] perturbation = {eps}: cannot elongate the shape by it "
+                         f"keeping area and volume ({msg})")
+    return c + (P - c) * np.array([1 + eps, s[0], s[1]])
+
+
+def read_shape_file(scene: Scene, order: int) -> SurfaceMesh:
+    """The mesh of a ``kind = "file"`` scene; :class:`MeshError` names what is wrong."""
+    from vesifem.io import read_mesh
+
+    path = scene.resolve(scene.shape.file)
+    try:
+        mesh, _ = read_mesh(path)
+    except MeshError as exc:
+        raise MeshError(f"[shape] file {exc}") from None
+    if mesh.order != order:
+        raise MeshError(f"[shape] file {path}: order-{mesh.order} mesh, but operator "
+                        f"{scene.model.operator} needs order {order}")
+    return mesh
+
+
+def spheroid_mesh(v: float, kind: str, level: int, order: int, tol: float = 1e-10,
+                  max_iterations: int = 20) -> SurfaceMesh:
+    """The scenes' spheroid mesh (icosahedral, ``10·4^level + 2`` nodes) whose *discrete*
+    reduced volume is ``v``: the spheroid's axis ratio is corrected by a secant iteration
+    (an inscribed mesh of the exact v = 0.635 spheroid has v = 0.634 at 642 nodes, and
+    t_tr and Ca_c are sensitive to v). The oblate spheroid lies flat on the wall (short axis
+    along y), the prolate one has its long axis along the flow (x).
+    """
+    from vesifem.analysis.bending import ellipsoid_meshes
+
+    def mesh_for(vv: float) -> SurfaceMesh:
+        a, _, c = spheroid_for_reduced_volume(vv, kind)
+        axes = np.array([a, c, a]) if kind == "oblate" else np.array([c, a, a])
+        return ellipsoid_meshes(axes, level - (1 if order == 2 else 0), order)
+
+    def discrete_v(m: SurfaceMesh) -> float:
+        return measures(m.points, m.triangles).reduced_volume
+
+    if v >= 1.0:
+        return mesh_for(v)
+    x0, x1 = v, min(v + 1e-3, 1.0 - 1e-9)
+    f0, m1 = discrete_v(mesh_for(x0)) - v, mesh_for(x1)
+    f1 = discrete_v(m1) - v
+    for _ in range(max_iterations):
+        if abs(f1) < tol or f1 == f0:
+            break
+        x0, x1, f0 = x1, float(np.clip(x1 - f1 * (x1 - x0) / (f1 - f0), 1e-3, 1 - 1e-9)), f1
+        m1 = mesh_for(x1)
+        f1 = discrete_v(m1) - v
+    return m1
+
+
+def initial_mesh(scene: Scene) -> SurfaceMesh:
+    """The initial surface (nodes on the surface), R0 = 1, centroid at the origin."""
+    sh = scene.shape
+    order = 2 if scene.model.operator == "fem-p2" else 1
+    if sh.kind == "file":
+        mesh = read_shape_file(scene, order)
+    else:
+        mesh = spheroid_mesh(sh.reduced_volume, sh.kind, sh.level, order)
+    s = measures(mesh.points, mesh.triangles)
+    mesh = mesh.with_points((np.asarray(mesh.points) - s.centroid) / s.r0)
+    if sh.perturbation:
+        mesh = mesh.with_points(_stretch_preserving(mesh, sh.perturbation))
+    return mesh
+
+
+def place(points: np.ndarray, triangles: np.ndarray, scene: Scene) -> np.ndarray:
+    """Surface points moved so that the centroid is at (0, h0, 0) (wall) or the origin."""
+    s = measures(points, triangles)
+    target = np.zeros(3)
+    if scene.model.wall:
+        target[WALL_AXIS] = scene.model.height
+    return points - s.centroid + target
+
+
+def check_placement(points: np.ndarray, scene: Scene) -> None:
+    """Refuse an initial height that puts the vesicle through the wall or inside min_gap."""
+    if not scene.model.wall:
+        return
+    low = float(points[:, WALL_AXIS].min())
+    if low < scene.stop.min_gap:
+        where = "below the wall y = 0" if low <= 0 else f"within min_gap = {scene.stop.min_gap:g}"
+        raise SceneError(f"[model] height = {scene.model.height:g} puts the lowest node of the "
+                         f"initial shape at y = {low:.3g}, {where}: raise the height")
+
+
+# -- relaxation --------------------------------------------------------------------------------
+
+
+#: Area relaxation rate of the initial relaxation when the scene sets none (1/simulation time).
+RELAX_AREA_RELAXATION = 10.0
+
+
+def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
+    """The Ca = 0 free-space relaxation of ``[shape] relax_time`` (simulation time), with the
+    scene's integrator, regularisation and fault checks (not recorded).
+
+    Whatever the scene's drift settings, the relaxation keeps the reduced volume: the total
+    area and the volume are restored after every step (:func:`project_area_volume`) and the
+    tension solve relaxes the area at the scene's rate or :data:`RELAX_AREA_RELAXATION`.
+
+    Raises:
+        SimulationError: on a fault; the message says it happened in the relaxation.
+    """
+    sh, m = scene.shape, scene.model
+    if sh.relax_time <= 0:
+        return X
+    kwargs = dict(model_kwargs, area_relaxation=max(m.area_relaxation, RELAX_AREA_RELAXATION))
+    model = VesicleModel(op, wall=False, shear_rate=0.0, **kwargs)
+    P = op.surface_points(X)
+    area0, volume0 = area_volume(P, op.mesh.triangles)
+    monitor = Monitor(scene.stop, False, op.mesh.triangles, area0, volume0,
+                      face_normals(P, np.asarray(op.mesh.corners)))
+    corrections = Corrections(m.regularize * scene.relax_dt_reported, area0, volume0)
+    ts = m.kappa / m.viscosity
+    stepper = Stepper(model, scene.time.integrator, corrections, monitor, ts,
+                      scene.time.trap_tol, scene.time.trap_maxiter)
+    nsteps = max(1, round(sh.relax_time / sh.relax_dt))
+    if abs(nsteps * sh.relax_dt - sh.relax_time) > 1e-9 * sh.relax_time:
+        logger.warning("relax_time = %g is not a multiple of relax_dt = %g: %d steps of %g",
+                       sh.relax_time, sh.relax_dt, nsteps, sh.relax_time / nsteps)
+    st = VesicleState(X, np.zeros(op.tension_nodes.size))
+    try:
+        for _ in range(nsteps):
+            st, _ = stepper.advance(st, sh.relax_time / nsteps)
+    except SimulationError as exc:
+        raise SimulationError(exc.reason, f"in the initial relaxation: {exc.message}",
+                              exc.t) from exc
+    da, dv = stepper.last_drifts
+    logger.info("relaxation: %d steps, area drift %+.1e, volume drift %+.1e", nsteps, da, dv)
+    return np.array(st.points)

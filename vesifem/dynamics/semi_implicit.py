@@ -1,0 +1,146 @@
+"""The saddle system of the semi-implicit step and its lagged dense-LU preconditioner.
+
+With the bending force linearised at X_n, f^κ(X_n + dt v) ≈ f^κ(X_n) - dt κ B v with
+B = M⁻¹K M⁻¹K per component (K the Laplace-Beltrami stiffness, M the operator's own mass
+matrix of the current surface), the velocity v (N, 3) and the tension γ (n_t,) solve
+
+    (L + dt κ G B) v + G M⁻¹Dᵀ γ = v∞ + G f^κ,    D v = r,
+
+L the values matrix of the operator (identity for finite elements, the Loop limit matrix), G the
+dense single layer, D the surface divergence and r the area-relaxation target.
+:class:`SaddleSystem` is that system at one geometry (a matvec and, for the preconditioner, its
+dense matrix); :class:`LaggedFactorisation` keeps the LU of the system at an earlier step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as dense_la
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from vesifem.operators import MassSolver
+
+
+@dataclass(frozen=True, eq=False)
+class SaddleSystem:
+    """The semi-implicit saddle system at one geometry (see the module docstring).
+
+    Attributes:
+        G: (3N, 3N) single-layer matrix, node-major (1/8πη included).
+        K: (N, N) Laplace-Beltrami stiffness.
+        mass: solver of the (N, N) velocity mass matrix M.
+        D: (n_t, 3N) surface divergence.
+        L3: (3N, 3N) values matrix ⊗ I3.
+        dt_kappa: dt κ (simulation time × bending modulus).
+    """
+
+    G: np.ndarray
+    K: sp.csr_matrix
+    mass: MassSolver
+    D: sp.csr_matrix
+    L3: sp.csr_matrix
+    dt_kappa: float
+
+    @property
+    def n(self) -> int:
+        return self.K.shape[0]
+
+    @property
+    def size(self) -> int:
+        return 3 * self.n + self.D.shape[0]
+
+    def bilaplacian(self, v: np.ndarray) -> np.ndarray:
+        """B v = M⁻¹K M⁻¹K v for v (N, 3)."""
+        return self.mass.solve(self.K @ self.mass.solve(self.K @ v))
+
+    def tension_force(self, gamma: np.ndarray) -> np.ndarray:
+        """f^γ = -M⁻¹Dᵀγ (N, 3)."""
+        return -self.mass.solve((self.D.T @ gamma).reshape(self.n, 3))
+
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(v (N, 3), γ (n_t,)) from a solution vector (3N + n_t,)."""
+        return z[: 3 * self.n].reshape(self.n, 3), z[3 * self.n:]
+
+    def matvec(self, z: np.ndarray) -> np.ndarray:
+        v, g = self.split(z)
+        top = (self.L3 @ z[: 3 * self.n] + self.dt_kappa * (self.G @ self.bilaplacian(v).ravel())
+               - self.G @ self.tension_force(g).ravel())
+        return np.concatenate([top, self.D @ z[: 3 * self.n]])
+
+    def operator(self) -> sla.LinearOperator:
+        return sla.LinearOperator((self.size, self.size), matvec=self.matvec, dtype=np.float64)
+
+    def dense(self) -> np.ndarray:
+        """The system matrix (3N + n_t)², assembled densely (O(N³): a few seconds at 642
+        nodes, ≈ 20 s at 2562)."""
+        n, nt = self.n, self.D.shape[0]
+        Y = self.mass.solve(self.K.toarray())  # M⁻¹K, dense (N, N)
+        Bs = Y @ Y
+        A = np.empty((3 * n, 3 * n))
+        for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
+            # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
+            A[:, comp::3] = self.dt_kappa * (np.ascontiguousarray(self.G[:, comp::3]) @ Bs)
+        A += self.L3.toarray()
+        DT = self.D.T.tocsr()
+        MinvDT = np.empty((3 * n, nt))
+        for k in range(3):
+            MinvDT[k::3] = self.mass.solve(DT[k::3].toarray())
+        return np.block([[A, self.G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
+
+
+class LaggedFactorisation:
+    """Dense LU of the saddle system at an earlier step, used as the GMRES preconditioner.
+
+    It is rebuilt when the step size or the size changes, after ``refactor_every`` uses, when
+    the previous solve needed more than ``refactor_iterations`` GMRES iterations, or after
+    :meth:`invalidate` (the run calls it at every checkpoint, so that a resumed run refactorises
+    at the same step as an uninterrupted one and ends bitwise identically).
+
+    Args:
+        refactor_every: uses of one factorisation before it is rebuilt.
+        refactor_iterations: GMRES iterations beyond which the next step rebuilds it.
+    """
+
+    def __init__(self, refactor_every: int = 20, refactor_iterations: int = 8):
+        self.refactor_every = int(refactor_every)
+        self.refactor_iterations = int(refactor_iterations)
+        self._lu: tuple | None = None
+        self._key: tuple | None = None
+        self._age = 0
+        self.factorisations = 0
+
+    def invalidate(self) -> None:
+        """The next call of :meth:`preconditioner` refactorises."""
+        self._lu = None
+
+    def is_stale(self, key: tuple) -> bool:
+        return self._lu is None or self._key != key or self._age >= self.refactor_every
+
+    def preconditioner(self, system: SaddleSystem, key: tuple) -> tuple[sla.LinearOperator,
+                                                                        bool]:
+        """The preconditioner for ``system`` and whether it was factorised just now.
+
+        Args:
+            system: the current saddle system.
+            key: what the factorisation depends on besides the slowly changing geometry
+                (step size, size).
+        """
+        fresh = self.is_stale(key)
+        if fresh:
+            self._lu = dense_la.lu_factor(system.dense(), check_finite=True)
+            self._key = key
+            self._age = 0
+            self.factorisations += 1
+        lu = self._lu
+        P = sla.LinearOperator((system.size,) * 2, dtype=np.float64,
+                               matvec=lambda r: dense_la.lu_solve(lu, r))
+        return P, fresh
+
+    def record(self, iterations: int) -> None:
+        """Count one use; schedule a rebuild if it needed too many iterations."""
+        self._age += 1
+        if iterations > self.refactor_iterations:
+            self._age = self.refactor_every

@@ -1,0 +1,89 @@
+"""Krylov solves behind one interface: the scipy keyword shim and the iteration counter.
+
+scipy renamed the relative tolerance of its Krylov solvers ``tol`` -> ``rtol`` (1.12) and
+dropped ``tol`` (1.14); Debian 12 ships 1.10, Debian 13 1.15. Every Krylov call in vesifem
+goes through :func:`gmres` or :func:`cg`, which pass the tolerance under the name the installed
+scipy knows, count the iterations once, and return the true relative residual.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse.linalg as sla
+
+
+def tolerance_keyword(fn: Callable) -> str:
+    """The name of the relative-tolerance argument of the installed scipy's Krylov ``fn``."""
+    return "rtol" if "rtol" in inspect.signature(fn).parameters else "tol"
+
+
+class KrylovError(RuntimeError):
+    """A Krylov solve did not converge (the message says which and how far it got)."""
+
+
+@dataclass(frozen=True)
+class KrylovResult:
+    """Outcome of one Krylov solve.
+
+    Attributes:
+        x: (n,) the solution.
+        info: scipy's exit code (0: converged).
+        iterations: inner iterations (GMRES) or iterations (CG).
+        residual: |A x - b| / |b| (0 for b = 0).
+    """
+
+    x: np.ndarray
+    info: int
+    iterations: int
+    residual: float
+
+    def converged(self, rtol: float, slack: float = 10.0) -> bool:
+        """True if scipy reported success and the true residual is within ``slack`` × rtol."""
+        return self.info == 0 and bool(np.isfinite(self.residual)) and \
+            self.residual <= slack * rtol
+
+
+def _solve(fn: Callable, A, b: np.ndarray, rtol: float, **kwargs) -> KrylovResult:
+    b = np.asarray(b, dtype=np.float64)
+    bnorm = float(np.linalg.norm(b))
+    if bnorm == 0.0:
+        return KrylovResult(np.zeros_like(b), 0, 0, 0.0)
+    count = [0]
+
+    def cb(_):
+        count[0] += 1
+
+    x, info = fn(A, b, atol=0.0, callback=cb, **{tolerance_keyword(fn): rtol}, **kwargs)
+    residual = float(np.linalg.norm(A @ x - b)) / bnorm
+    return KrylovResult(x, int(info), count[0], residual)
+
+
+def gmres(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None,
+          restart: int = 60, maxiter: int | None = None) -> KrylovResult:
+    """Restarted GMRES (scipy) for A x = b to relative residual ``rtol``.
+
+    Args:
+        A: (n, n) matrix or LinearOperator.
+        b: (n,) right-hand side.
+        rtol: relative residual (absolute tolerance 0).
+        x0: initial guess.
+        M: preconditioner (a matrix or LinearOperator approximating A⁻¹).
+        restart: restart length.
+        maxiter: restart cycles.
+
+    Returns:
+        :class:`KrylovResult` (iterations: inner iterations); b = 0 gives x = 0 at once.
+    """
+    return _solve(sla.gmres, A, b, rtol, x0=x0, M=M, restart=restart, maxiter=maxiter,
+                  callback_type="pr_norm")
+
+
+def cg(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None,
+       maxiter: int | None = None) -> KrylovResult:
+    """Conjugate gradients (scipy) for a symmetric positive definite A; arguments as
+    :func:`gmres`."""
+    return _solve(sla.cg, A, b, rtol, x0=x0, M=M, maxiter=maxiter)
