@@ -198,17 +198,26 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert np.array_equal(d1["beta"], d2["beta"])
 
 
-def test_blow_up_is_detected_not_hung(tmp_path):
-    """Explicit Euler at 1.3x its measured h³ step limit (γ̇dt 0.0149 at 162 nodes, Ca = 0,
-    demo_stability): the error grows by a fixed factor per step, so within 40 steps the run
-    stops on a named fault, the checkpoint kept."""
-    s = small_scene(time={"integrator": "euler", "dt": 0.02, "end": 0.8})
+def test_instability_is_detected_and_the_stable_scheme_is_not_stopped(tmp_path):
+    """Explicit Euler at γ̇dt = 0.05, 3.4x its measured h³ step limit at 162 nodes (0.0149,
+    demo_stability): the Ca = 0 relaxation is a gradient flow, so a rising energy is the
+    signature of the instability; the run must stop on a fault before its end, after the
+    energy rose, the checkpoint kept. The semi-implicit scheme at the same step (its limit:
+    0.22) runs to the end with the energy falling at every output. Specific fault reasons are
+    tested one by one in test_reliability."""
+    common = dict(output={"every": 0.05, "checkpoint_every": 0.1},
+                  stop={"area_tol": 0.5, "volume_tol": 0.5})
+    s = small_scene(time={"integrator": "euler", "dt": 0.05, "end": 2.0}, **common)
     with pytest.raises(SimulationError) as exc:
-        run(s, out=tmp_path, progress=False)
-    assert exc.value.reason in {"blow-up", "inverted", "area-drift", "volume-drift", "nan"}
-    assert exc.value.t < 0.8
-    assert json.loads((tmp_path / "summary.json").read_text())["status"] == "failed"
-    assert (tmp_path / "checkpoint.npz").exists()
+        run(s, out=tmp_path / "euler", progress=False)
+    d = read_diagnostics(tmp_path / "euler" / "diagnostics.csv")
+    assert exc.value.t < 2.0 and np.diff(d["energy"]).max() > 0
+    assert json.loads((tmp_path / "euler" / "summary.json").read_text())["status"] == "failed"
+    assert (tmp_path / "euler" / "checkpoint.npz").exists()
+    s = small_scene(time={"integrator": "semi-implicit", "dt": 0.05, "end": 1.0}, **common)
+    res = run(s, out=tmp_path / "si", progress=False)
+    assert res.summary["status"] == "completed"
+    assert np.all(np.diff(res.diagnostics["energy"]) < 0)
 
 
 def test_relaxation_keeps_the_reduced_volume_for_every_operator():

@@ -143,7 +143,8 @@ def test_spheroid_force_converges_away_from_extraordinary_vertices(kind):
     oblate 3.4e-5 -> 1.6e-6 (order 2.2), prolate 3.5e-5 -> 8.2e-7 (order 2.7). The global max
     error does *not* fall (oblate 7.7e-2, 2.4e-1, 1.5): Loop's limit surface has a curvature
     defect at valence-5 vertices (the subsubdominant eigenvalues lie below λ1², a flat spot),
-    so the force, a fourth derivative, grows like h^-2 there. The test asserts both findings.
+    so the force, a fourth derivative, grows like h^-2 there. The test asserts the convergence
+    and bounds the defect (a fix must not fail it).
     """
     rows = spheroid_errors(kind, (3, 4, 5))
     h = [r["h"] for r in rows]
@@ -151,9 +152,14 @@ def test_spheroid_force_converges_away_from_extraordinary_vertices(kind):
     assert fit_order(h, [r["far_max"] for r in rows]) >= 1.5
     assert fit_order(h, [r["energy"] for r in rows]) >= 2.0
     assert rows[-1]["far_l2"] < 1e-2 and rows[-1]["energy"] < 1e-5
-    # the finding: the global max error sits at a valence-5 vertex and does not converge
-    assert rows[-1]["worst_node_ev_distance"] < 2.5 * rows[-1]["h"]
-    assert fit_order(h[1:], [r["all_max"] for r in rows[1:]]) < 0.5
+    # the finding (a known defect, asserted as a bound to be improved, measured 2026-12-14 at
+    # 10242 control points: global max 1.5 oblate, 0.12 prolate, against 7.5e-3 / 2.4e-3 away
+    # from the valence-5 vertices): where the global max error exceeds the far-field one, it
+    # sits at a valence-5 vertex
+    worst, far = rows[-1]["all_max"], rows[-1]["far_max"]
+    assert worst < 2.0
+    if worst > 3 * far:
+        assert rows[-1]["worst_node_ev_distance"] < 2.5 * rows[-1]["h"]
 
 
 def torus_mesh(n, R=2.0, r=0.8):
