@@ -224,6 +224,36 @@ class SurfaceOperator(abc.ABC):
         return BemSurface.from_mesh(self.mesh)
 
 
+@dataclass(frozen=True)
+class OperatorTraits:
+    """What a scene needs to know about an operator before building it.
+
+    Attributes:
+        mesh_order: 1 (3-node triangles) or 2 (6-node curved triangles).
+        vertex_smoothing: whether tangential umbrella smoothing of the vertices keeps the
+            operator's geometric accuracy (not for 6-node meshes: the vertices move at the
+            accuracy of the coarse vertex mesh, measured 0.3 % in area, where P2 is at 1e-5).
+    """
+
+    mesh_order: int = 1
+    vertex_smoothing: bool = True
+
+
+_TRAITS: dict[str, OperatorTraits] = {
+    "loop": OperatorTraits(),
+    "fem-p1": OperatorTraits(),
+    "fem-p1-lumped": OperatorTraits(),
+    "fem-p2": OperatorTraits(mesh_order=2, vertex_smoothing=False),
+}
+
+
+def operator_traits(name: str) -> OperatorTraits:
+    """The :class:`OperatorTraits` of operator ``name``."""
+    if name not in _TRAITS:
+        raise ValueError(f"unknown operator {name!r}; choose one of {available_operators()}")
+    return _TRAITS[name]
+
+
 _REGISTRY: dict[str, tuple[str, str, dict]] = {
     "loop": ("vesifem.loop.operator", "LoopOperator", {}),
     "fem-p1": ("vesifem.fem.bending", "FemBendingOperator", {"lumped": False, "order": 1}),

@@ -24,7 +24,7 @@ from vesifem.geometry import project_to_ellipsoid, scale_to_ellipsoid, to_order2
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 from vesifem.io.tables import median_time
 from vesifem.loop import subdivision_sphere
-from vesifem.operators import make_operator
+from vesifem.operators import make_operator, operator_traits
 
 #: nodes of the base meshes: level l of the P1/Loop family has 10·4^l + 2 nodes; the P2 family
 #: uses level l - 1, which has the same number of nodes (vertices + edge nodes).
@@ -71,7 +71,7 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
     """
     rows = []
     for level in levels:
-        order = 2 if name == "fem-p2" else 1
+        order = operator_traits(name).mesh_order
         m = ellipsoid_meshes(axes, level - (P2_LEVEL_SHIFT if order == 2 else 0), order)
         t0 = time.perf_counter()
         op = make_operator(name, m)

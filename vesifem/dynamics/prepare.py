@@ -21,6 +21,7 @@ from vesifem.dynamics.state import VesicleState
 from vesifem.dynamics.stepper import Corrections, Stepper
 from vesifem.geometry import area_volume, measures, spheroid_for_reduced_volume
 from vesifem.geometry.mesh import MeshError, SurfaceMesh
+from vesifem.operators import operator_traits
 
 logger = logging.getLogger(__name__)
 
@@ -153,7 +154,7 @@ def spheroid_mesh(v: float, kind: str, level: int, order: int, tol: float = 1e-1
 def initial_mesh(scene: Scene) -> SurfaceMesh:
     """The initial surface (nodes on the surface), R0 = 1, centroid at the origin."""
     sh = scene.shape
-    order = 2 if scene.model.operator == "fem-p2" else 1
+    order = operator_traits(scene.model.operator).mesh_order
     if sh.kind == "file":
         mesh = read_shape_file(scene, order)
     else:

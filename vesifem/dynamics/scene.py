@@ -53,7 +53,7 @@ import tomllib
 
 from vesifem import conventions
 from vesifem.dynamics.integrators import INTEGRATORS
-from vesifem.operators import available_operators
+from vesifem.operators import available_operators, operator_traits
 
 logger = logging.getLogger(__name__)
 
@@ -224,10 +224,10 @@ class Scene:
             raise SceneError(f"[model] gmres_rtol must lie in (0, 1), got {m.gmres_rtol}")
         if m.area_relaxation < 0 or m.regularize < 0:
             raise SceneError("[model] area_relaxation and regularize must be >= 0")
-        if m.regularize > 0 and m.operator == "fem-p2":
-            raise SceneError("[model] regularize > 0 is not available for fem-p2: the umbrella "
-                             "smoothing of the vertices is only as accurate as the vertex mesh "
-                             "and would spoil the P2 geometry")
+        if m.regularize > 0 and not operator_traits(m.operator).vertex_smoothing:
+            raise SceneError(f"[model] regularize > 0 is not available for {m.operator}: the "
+                             "umbrella smoothing of the vertices is only as accurate as the "
+                             "vertex mesh and would spoil the curved geometry")
         for what, dt in (("[time] dt", t.dt), ("[shape] relax_dt", self.relax_dt_reported)):
             if m.regularize * dt > 0.5:
                 raise SceneError(f"[model] regularize = {m.regularize:g} with {what} = {dt:g} "
