@@ -128,10 +128,11 @@ def test_memory_estimate_counts_the_dense_matrices():
     from vesifem.dynamics.prepare import memory_estimate
 
     n = 2562
-    explicit = memory_estimate(n, n, "euler")
-    semi = memory_estimate(n, n, "semi-implicit")
+    explicit = memory_estimate(n, n, 0)
+    semi = memory_estimate(n, n, 1)
     assert explicit - 500 * 2**20 == 72 * n * n  # the (3N)² float64 single layer
-    assert semi - explicit == 112 * n * n + 16 * (4 * n) ** 2
+    assert semi - explicit == 112 * n * n + 16 * (4 * n) ** 2  # + the saddle matrix and its LU
+    assert memory_estimate(n, n, 2) - semi == 8 * (4 * n) ** 2
 
 
 def test_vesicle_through_the_wall_is_refused(tmp_path):

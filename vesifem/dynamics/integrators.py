@@ -1,4 +1,4 @@
-"""Time integrators: ``step(model, state, dt) -> (VesicleState, StepInfo)``.
+"""Time integrators: ``step(model, state, dt, method) -> (VesicleState, StepInfo)``.
 
 All schemes advance the operator's points with the membrane velocity (nodes advect with the
 fluid; Loop control points with the velocity coefficients). ``dt`` is in simulation time
@@ -17,6 +17,18 @@ fluid; Loop control points with the velocity coefficients). ``dt`` is in simulat
   current surface and solved implicitly together with the tension constraint
   (:meth:`VesicleModel.solve_semi_implicit`); first order, the step is limited by accuracy,
   not by the h³ stiffness.
+* ``semi-implicit-2``: Richardson extrapolation of ``semi-implicit``,
+  X_{n+1} = 2 X_{1/2,1/2} - X_1 (two half steps against one full step): second order. Each
+  sub-step keeps the local inextensibility constraint (D v = 0 at every tension node) of its
+  own geometry. The extrapolation of the linearly implicit Euler step has the stability
+  function R(z) = 2/(1 - z/2)² - 1/(1 - z) for the implicit (bending) part, |R| < 1 on the
+  whole negative axis and R(-∞) = 0, so its step is limited by accuracy as the first-order
+  scheme's. It costs three semi-implicit solves per step and gives, for free, the local error
+  estimate |X_{1/2,1/2} - X_1| of the first-order solution used by adaptive stepping.
+
+Every integrator also offers :meth:`Integrator.step_with_error`: the step with a local error
+estimate (max nodal displacement difference, R0 units), by step doubling for the plain schemes
+(the result is then the two half steps) and by the built-in pair for ``semi-implicit-2``.
 """
 
 from __future__ import annotations
@@ -30,13 +42,12 @@ import numpy as np
 from vesifem.dynamics.model import SolverError, VelocityField, VesicleModel
 from vesifem.dynamics.state import VesicleState
 
-INTEGRATORS = ("euler", "rk2", "trapezoidal", "semi-implicit")
-
 
 @dataclass
 class StepInfo:
     """What a step measured: the velocity field at the start of the step, Krylov iterations and
-    residual of the tension solves, fixed-point iterations (trapezoidal), timings."""
+    residual of the tension solves, fixed-point iterations (trapezoidal), timings, and the
+    local error estimate (R0 units; NaN where none was computed)."""
 
     field: VelocityField
     gmres_iterations: int
@@ -45,6 +56,15 @@ class StepInfo:
     fixed_point_increment: float = 0.0
     seconds: float = 0.0
     timings: dict = dc_field(default_factory=dict)
+    error_estimate: float = float("nan")
+
+
+@dataclass(frozen=True)
+class StepOptions:
+    """Options of the trapezoidal fixed-point iteration."""
+
+    trap_tol: float = 1e-6
+    trap_maxiter: int = 30
 
 
 def _advance(state: VesicleState, X, gamma, dt) -> VesicleState:
@@ -59,60 +79,157 @@ def _sum_timings(*fields: VelocityField) -> dict:
     return out
 
 
+def _merge(infos: list[StepInfo], first: VelocityField) -> StepInfo:
+    """One StepInfo for several sub-steps (the field is that at the start)."""
+    timings: dict = {}
+    for i in infos:
+        for k, v in i.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
+    return StepInfo(first, sum(i.gmres_iterations for i in infos),
+                    max(i.gmres_residual for i in infos),
+                    sum(i.fixed_point_iterations for i in infos),
+                    max(i.fixed_point_increment for i in infos), 0.0, timings)
+
+
+class Integrator:
+    """A time-stepping scheme of order ``order`` (see the module docstring)."""
+
+    name = ""
+    order = 1
+    #: whether the scheme solves the semi-implicit saddle system (dense LU preconditioner)
+    uses_saddle_lu = False
+
+    def step(self, model: VesicleModel, state: VesicleState, dt: float,
+             options: StepOptions) -> tuple[VesicleState, StepInfo]:
+        raise NotImplementedError
+
+    @property
+    def error_order(self) -> int:
+        """Order of the solution whose local error :meth:`step_with_error` estimates (the
+        estimate scales like dt^(error_order + 1))."""
+        return self.order
+
+    def step_with_error(self, model: VesicleModel, state: VesicleState, dt: float,
+                        options: StepOptions) -> tuple[VesicleState, StepInfo]:
+        """Step doubling: two half steps (the result) against one full step; the estimate is
+        |X_half - X_full| / (2^p - 1), the local error of the half-step solution."""
+        full, i_full = self.step(model, state, dt, options)
+        mid, i1 = self.step(model, state, 0.5 * dt, options)
+        half, i2 = self.step(model, mid, 0.5 * dt, options)
+        info = _merge([i1, i2, i_full], i1.field)
+        info.error_estimate = float(np.abs(np.asarray(half.points) - full.points).max()
+                                    / (2**self.order - 1))
+        return VesicleState(half.points, half.tension, state.t + dt, state.step + 1), info
+
+
+class Euler(Integrator):
+    name, order = "euler", 1
+
+    def step(self, model, state, dt, options):
+        f0 = model.solve(state.points, state.tension)
+        new = _advance(state, state.points + dt * f0.velocity, f0.tension, dt)
+        return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual,
+                             timings=_sum_timings(f0))
+
+
+class Heun(Integrator):
+    name, order = "rk2", 2
+
+    def step(self, model, state, dt, options):
+        X = state.points
+        f0 = model.solve(X, state.tension)
+        f1 = model.solve(X + dt * f0.velocity, f0.tension)
+        new = _advance(state, X + 0.5 * dt * (f0.velocity + f1.velocity), f1.tension, dt)
+        return new, StepInfo(f0, f0.gmres_iterations + f1.gmres_iterations,
+                             max(f0.gmres_residual, f1.gmres_residual),
+                             timings=_sum_timings(f0, f1))
+
+
+class Trapezoidal(Integrator):
+    name, order = "trapezoidal", 2
+
+    def step(self, model, state, dt, options):
+        X = state.points
+        f0 = model.solve(X, state.tension)
+        iters, res = f0.gmres_iterations, f0.gmres_residual
+        scale = max(float(np.abs(dt * f0.velocity).max()), 1e-300)
+        Xk = X + dt * f0.velocity
+        gamma = f0.tension
+        fields = [f0]
+        inc = np.inf
+        fp = 0
+        for fp in range(1, options.trap_maxiter + 1):
+            fk = model.solve(Xk, gamma)
+            fields.append(fk)
+            iters += fk.gmres_iterations
+            res = max(res, fk.gmres_residual)
+            gamma = fk.tension
+            Xn = X + 0.5 * dt * (f0.velocity + fk.velocity)
+            inc = float(np.abs(Xn - Xk).max()) / scale
+            Xk = Xn
+            if not np.isfinite(inc) or inc < options.trap_tol:
+                break
+        if not (inc < options.trap_tol):
+            raise SolverError(
+                f"the trapezoidal fixed-point iteration did not converge in {fp} "
+                f"iterations (relative increment {inc:.2e} > {options.trap_tol:.0e}); reduce dt "
+                "(its step limit is below the explicit one) or use a semi-implicit scheme")
+        return _advance(state, Xk, gamma, dt), StepInfo(f0, iters, res, fp, inc,
+                                                        timings=_sum_timings(*fields))
+
+
+class SemiImplicit(Integrator):
+    name, order = "semi-implicit", 1
+    uses_saddle_lu = True
+
+    def step(self, model, state, dt, options):
+        f0 = model.solve_semi_implicit(state.points, dt, state.tension)
+        new = _advance(state, state.points + dt * f0.velocity, f0.tension, dt)
+        return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual, timings=f0.timings)
+
+
+class SemiImplicit2(Integrator):
+    """Richardson extrapolation of :class:`SemiImplicit` (module docstring)."""
+
+    name, order = "semi-implicit-2", 2
+    uses_saddle_lu = True
+    base = SemiImplicit()
+
+    @property
+    def error_order(self) -> int:
+        return self.base.order
+
+    def step_with_error(self, model, state, dt, options):
+        full, i_full = self.base.step(model, state, dt, options)
+        mid, i1 = self.base.step(model, state, 0.5 * dt, options)
+        half, i2 = self.base.step(model, mid, 0.5 * dt, options)
+        X = 2.0 * np.asarray(half.points) - np.asarray(full.points)
+        info = _merge([i1, i2, i_full], i1.field)
+        info.error_estimate = float(np.abs(np.asarray(half.points) - full.points).max())
+        return VesicleState(X, half.tension, state.t + dt, state.step + 1), info
+
+    def step(self, model, state, dt, options):
+        return self.step_with_error(model, state, dt, options)
+
+
+_REGISTRY: dict[str, Integrator] = {i.name: i for i in (Euler(), Heun(), Trapezoidal(),
+                                                       SemiImplicit(), SemiImplicit2())}
+INTEGRATORS = tuple(_REGISTRY)
+
+
+def integrator(method: str) -> Integrator:
+    """The :class:`Integrator` named ``method`` (one of :data:`INTEGRATORS`)."""
+    if method not in _REGISTRY:
+        raise ValueError(f"unknown integrator {method!r}; choose one of {INTEGRATORS}")
+    return _REGISTRY[method]
+
+
 def step(model: VesicleModel, state: VesicleState, dt: float, method: str = "euler",
          trap_tol: float = 1e-6, trap_maxiter: int = 30) -> tuple[VesicleState, StepInfo]:
     """Advance ``state`` by ``dt`` with ``method`` (one of :data:`INTEGRATORS`)."""
     if not dt > 0:
         raise ValueError(f"time step must be > 0, got {dt!r}")
     t0 = time.perf_counter()
-    X = state.points
-    if method == "semi-implicit":
-        f0 = model.solve_semi_implicit(X, dt, state.tension)
-        X1 = X + dt * f0.velocity
-        info = StepInfo(f0, f0.gmres_iterations, f0.gmres_residual, timings=f0.timings)
-        new = _advance(state, X1, f0.tension, dt)
-    else:
-        f0 = model.solve(X, state.tension)
-        iters, res = f0.gmres_iterations, f0.gmres_residual
-        if method == "euler":
-            X1, gamma, fields, fp, inc = X + dt * f0.velocity, f0.tension, [f0], 0, 0.0
-        elif method == "rk2":
-            Xs = X + dt * f0.velocity
-            f1 = model.solve(Xs, f0.tension)
-            X1 = X + 0.5 * dt * (f0.velocity + f1.velocity)
-            gamma, fields, fp, inc = f1.tension, [f0, f1], 0, 0.0
-            iters += f1.gmres_iterations
-            res = max(res, f1.gmres_residual)
-        elif method == "trapezoidal":
-            scale = max(float(np.abs(dt * f0.velocity).max()), 1e-300)
-            Xk = X + dt * f0.velocity
-            gamma = f0.tension
-            fields = [f0]
-            inc = np.inf
-            for fp in range(1, trap_maxiter + 1):
-                fk = model.solve(Xk, gamma)
-                fields.append(fk)
-                iters += fk.gmres_iterations
-                res = max(res, fk.gmres_residual)
-                gamma = fk.tension
-                Xn = X + 0.5 * dt * (f0.velocity + fk.velocity)
-                inc = float(np.abs(Xn - Xk).max()) / scale
-                Xk = Xn
-                if not np.isfinite(inc):
-                    break
-                if inc < trap_tol:
-                    break
-            else:
-                fp = trap_maxiter
-            if not (inc < trap_tol):
-                raise SolverError(
-                    f"the trapezoidal fixed-point iteration did not converge in {fp} "
-                    f"iterations (relative increment {inc:.2e} > {trap_tol:.0e}); reduce dt "
-                    "(its step limit is the explicit one) or use the semi-implicit scheme")
-            X1 = Xk
-        else:
-            raise ValueError(f"unknown integrator {method!r}; choose one of {INTEGRATORS}")
-        info = StepInfo(f0, iters, res, fp, inc, timings=_sum_timings(*fields))
-        new = _advance(state, X1, gamma, dt)
+    new, info = integrator(method).step(model, state, dt, StepOptions(trap_tol, trap_maxiter))
     info.seconds = time.perf_counter() - t0
     return new, info

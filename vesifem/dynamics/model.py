@@ -235,12 +235,11 @@ class VesicleModel:
                       dt: float) -> tuple[linalg.KrylovResult, bool]:
         """GMRES on the saddle system; a stale factorisation that fails is rebuilt once."""
         pre = self.preconditioner
-        key = (dt, system.n)
-        P, fresh = pre.preconditioner(system, key)
+        P, fresh = pre.preconditioner(system, dt)
         r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P, restart=40,
                          maxiter=10)
         if not r.converged(self.gmres_rtol) and not fresh:
-            pre.invalidate()
+            pre.discard_current()
             return self._solve_saddle(system, rhs, dt)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the semi-implicit solve did not converge: relative residual "

@@ -33,7 +33,10 @@ logger = logging.getLogger(__name__)
 COLUMNS = ["t", "step", "area", "volume", "reduced_volume", "energy", "L1", "L2", "L3", "beta",
            "theta", "taylor_dxy", "height", "lift_velocity", "area_drift", "volume_drift",
            "min_angle_deg", "edge_ratio", "gmres_iterations", "solver_residual", "step_seconds",
-           "bending_s", "bem_s", "tension_s", "io_s"]
+           "bending_s", "bem_s", "tension_s", "io_s", "dt", "rejected", "error_estimate"]
+
+#: Columns of steps.csv: every attempted step (reported units) and its outcome.
+STEP_COLUMNS = ["t", "dt", "error_estimate", "outcome"]
 
 
 def atomic_write(path: Path, data: bytes | str) -> None:
@@ -48,10 +51,10 @@ def atomic_write(path: Path, data: bytes | str) -> None:
 
 
 def read_diagnostics(path) -> dict:
-    """diagnostics.csv as a dict of float arrays."""
+    """diagnostics.csv as a dict of float arrays (columns missing from older runs: NaN)."""
     rows = read_csv(path)
-    return {c: np.array([float(r[c]) if r[c] not in ("", "None") else np.nan for r in rows])
-            for c in COLUMNS}
+    return {c: np.array([float(r[c]) if r.get(c) not in (None, "", "None") else np.nan
+                         for r in rows]) for c in COLUMNS}
 
 
 def transition_time(t: np.ndarray, beta: np.ndarray) -> float | None:
@@ -78,6 +81,8 @@ class History:
     t_prev: float
     e_prev: float
     reference_area: float
+    dt_next: float = float("nan")
+    rejected: float = 0.0
 
 
 def save_checkpoint(path: Path, state: VesicleState, history: History) -> None:
@@ -90,7 +95,8 @@ def save_checkpoint(path: Path, state: VesicleState, history: History) -> None:
 def load_checkpoint(path: Path) -> tuple[VesicleState, History]:
     with np.load(path, allow_pickle=False) as ck:
         state = VesicleState(ck["points"], ck["tension"], float(ck["t"]), int(ck["step"]))
-        history = History(**{k: float(ck[k]) for k in History.__dataclass_fields__})
+        history = History(**{k: float(ck[k]) for k in History.__dataclass_fields__
+                             if k in ck.files})
     return state, history
 
 
@@ -98,42 +104,59 @@ def load_checkpoint(path: Path) -> tuple[VesicleState, History]:
 
 
 class Writer:
-    """Diagnostics rows and VTU frames of one run directory.
+    """Diagnostics rows, attempted steps and VTU frames of one run directory.
 
-    On resume from checkpoint step ``resume_step``, the rows and frames written after it (and
-    an off-cadence final row of an earlier, shorter run) are dropped: the resumed run writes
-    them again, as an uninterrupted run would.
+    On resume from a checkpoint at (step, t), the rows and frames written after it (and an
+    off-grid final row of an earlier, shorter run) are dropped, and so are the attempts from
+    t on: the resumed run writes them again, as an uninterrupted run would.
 
     Args:
         out: the run directory.
         scene: the scene (written as scene.toml).
         mesh: the surface mesh topology (frames).
-        out_every: output cadence in steps.
-        resume_step: the checkpoint step of a resumed run, None for a fresh one.
+        on_grid: (step, reported t) -> whether a row is a regular output.
+        resume: (step, reported t) of the checkpoint of a resumed run, None for a fresh one.
     """
 
-    def __init__(self, out: Path, scene: Scene, mesh: SurfaceMesh, out_every: int,
-                 resume_step: int | None):
+    def __init__(self, out: Path, scene: Scene, mesh: SurfaceMesh, on_grid,
+                 resume: tuple[int, float] | None):
         self.out = out
         self.mesh = mesh
         (out / "frames").mkdir(parents=True, exist_ok=True)
         self.csv_path = out / "diagnostics.csv"
+        self.steps_path = out / "steps.csv"
         self.series_path = out / "vesicle.vtu.series"
         self.frames: list[dict] = []
         keep: list[dict] = []
-        if resume_step is not None:
-            def kept(step: int) -> bool:
-                return step <= resume_step and step % out_every == 0
+        attempts: list[dict] = []
+        if resume is not None:
+            step0, t0 = resume
 
-            keep = [r for r in read_csv(self.csv_path) if kept(int(float(r["step"])))]
+            def kept(step: int, t: float) -> bool:
+                return step <= step0 and (step == 0 or on_grid(step, t))
+
+            keep = [r for r in read_csv(self.csv_path)
+                    if kept(int(float(r["step"])), float(r["t"]))]
+            if self.steps_path.exists():
+                attempts = [a for a in read_csv(self.steps_path)
+                            if float(a["t"]) < t0 - 1e-12 * max(1.0, abs(t0))]
             if self.series_path.exists():
                 s = json.loads(self.series_path.read_text())
-                self.frames = [fr for fr in s.get("files", []) if kept(fr["step"])]
-        with open(self.csv_path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=COLUMNS)
-            w.writeheader()
-            w.writerows(keep)
+                self.frames = [fr for fr in s.get("files", []) if kept(fr["step"], fr["time"])]
+        for path, cols, rows in ((self.csv_path, COLUMNS, keep),
+                                 (self.steps_path, STEP_COLUMNS, attempts)):
+            with open(path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(rows)
         atomic_write(out / "scene.toml", scene.to_toml())
+
+    def attempts(self, attempts, time_scale: float) -> None:
+        """Append attempted steps (:class:`vesifem.dynamics.stepper.Attempt`)."""
+        with open(self.steps_path, "a", newline="") as f:
+            w = csv.writer(f)
+            for a in attempts:
+                w.writerow([a.t * time_scale, a.dt * time_scale, a.error, a.outcome])
 
     def row(self, row: dict) -> None:
         with open(self.csv_path, "a", newline="") as f:
@@ -243,11 +266,14 @@ class Progress:
             self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True,
                             desc=desc, file=self.stream)
 
-    def update(self, **postfix) -> None:
-        self.done += 1
+    def update(self, to: int | None = None, **postfix) -> None:
+        """Advance to ``to`` units (default: one more)."""
+        new = self.done + 1 if to is None else int(to)
+        delta, self.done = new - self.done, new
         self.postfix.update(postfix)
         if self.bar is not None:
-            self.bar.update(1)
+            if delta:
+                self.bar.update(delta)
             if postfix:
                 self.bar.set_postfix(**postfix)
         elif self.enabled and (self.done >= self.next_line or self.done == self.total):

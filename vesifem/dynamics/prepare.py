@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from vesifem.conventions import WALL_AXIS
+from vesifem.dynamics.integrators import integrator
 from vesifem.dynamics.model import VesicleModel
 from vesifem.dynamics.monitor import Monitor, SimulationError, face_normals
 from vesifem.dynamics.scene import Scene, SceneError
@@ -39,20 +40,29 @@ def icosahedral_nodes(level: int) -> int:
     return 10 * 4**level + 2
 
 
-def memory_estimate(n_nodes: int, n_tension: int, integrator: str) -> int:
+def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int) -> int:
     """Peak bytes of a run's dense linear algebra (the dense single-layer backend).
 
-    Every scheme keeps the (3N)² single-layer matrix (72 N² bytes). The semi-implicit
-    preconditioner also builds, transiently, the (3N)² bending block and the strided copies of
-    G (~112 N² bytes), and the dense saddle matrix of size (3N + n_t)² with its LU
-    factorisation (2 × 8 (3N + n_t)² bytes). 0.5 GB is added for everything else (operators,
-    DOLFINx, numba).
+    Every scheme keeps the (3N)² single-layer matrix (72 N² bytes). The semi-implicit schemes
+    also build, transiently, the (3N)² bending block and the strided copies of G
+    (~112 N² bytes) and the dense saddle matrix of size (3N + n_t)², and keep
+    ``lu_factorisations`` LU factorisations of it (8 (3N + n_t)² bytes each: one for
+    semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps). 0.5 GB is added
+    for everything else (operators, DOLFINx, numba).
     """
     n, nt = int(n_nodes), int(n_tension)
     total = 72 * n * n + 500 * 2**20
-    if integrator == "semi-implicit":
-        total += 112 * n * n + 16 * (3 * n + nt) ** 2
+    if lu_factorisations > 0:
+        total += 112 * n * n + 8 * (1 + lu_factorisations) * (3 * n + nt) ** 2
     return total
+
+
+def lu_factorisations(scene: Scene) -> int:
+    """Saddle-system LU factorisations a scene's integrator keeps (0 for explicit schemes)."""
+    integ = integrator(scene.time.integrator)
+    if not integ.uses_saddle_lu:
+        return 0
+    return 2 if (scene.time.adaptive or integ.order > 1) else 1
 
 
 def available_memory() -> int:
@@ -70,15 +80,16 @@ def available_memory() -> int:
 def check_memory(scene: Scene, n_nodes: int, n_tension: int | None = None) -> None:
     """Refuse a scene whose dense solves would not fit in the available memory."""
     nt = n_nodes if n_tension is None else n_tension
-    need = memory_estimate(n_nodes, nt, scene.time.integrator)
+    lus = lu_factorisations(scene)
+    need = memory_estimate(n_nodes, nt, lus)
     have = available_memory()
     if need > have:
         raise ResourceError(
             f"{n_nodes} nodes with the {scene.time.integrator} integrator need about "
             f"{need / 2**30:.1f} GiB (dense single layer"
-            f"{' and saddle-system LU' if scene.time.integrator == 'semi-implicit' else ''}), "
+            f"{f' and {lus} saddle-system LU' if lus else ''}), "
             f"but only {have / 2**30:.1f} GiB is available: use a lower [shape] level"
-            + (" or an explicit integrator" if scene.time.integrator == "semi-implicit" else ""))
+            + (" or an explicit integrator" if lus else ""))
 
 
 # -- the initial surface -----------------------------------------------------------------------
@@ -213,8 +224,8 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     area0, volume0 = area_volume(P, op.mesh.triangles)
     monitor = Monitor(scene.stop, False, op.mesh.triangles, area0, volume0,
                       face_normals(P, np.asarray(op.mesh.corners)))
-    corrections = Corrections(m.regularize * scene.relax_dt_reported, area0, volume0)
     ts = m.kappa / m.viscosity
+    corrections = Corrections(m.regularize * ts, area0, volume0)
     stepper = Stepper(model, scene.time.integrator, corrections, monitor, ts,
                       scene.time.trap_tol, scene.time.trap_maxiter)
     nsteps = max(1, round(sh.relax_time / sh.relax_dt))

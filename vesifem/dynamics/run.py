@@ -27,7 +27,7 @@ import signal
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -66,9 +66,10 @@ from vesifem.dynamics.prepare import (
 )
 from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
-from vesifem.dynamics.stepper import Corrections, Stepper
+from vesifem.dynamics.stepper import Attempt, Corrections, StepControl, Stepper, advance_adaptive
 from vesifem.geometry import measures
 from vesifem.geometry.mesh import SurfaceMesh
+from vesifem.io.tables import read_csv
 from vesifem.operators import SurfaceOperator, make_operator
 
 __all__ = ["COLUMNS", "Result", "SimulationError", "initial_mesh", "mesh_quality",
@@ -89,23 +90,95 @@ class Result:
     rows: list = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class Plan:
-    """Step counts of a scene: step size (simulation time), steps in all, output and
-    checkpoint cadences (steps), reported time per simulation time."""
+class FixedSchedule:
+    """Constant steps dt (simulation time); rows every ``out_every`` steps and at the end,
+    checkpoints every ``ckpt_every`` steps."""
 
-    dt: float
-    n_total: int
-    out_every: int
-    ckpt_every: int
-    time_scale: float
+    def __init__(self, scene: Scene):
+        self.time_scale = ts = scene.time_scale
+        self.dt = scene.time.dt / ts
+        self.n_total = scene.steps(scene.time.end, "[time] end")
+        self.out_every = scene.steps(scene.output.every, "[output] every")
+        self.ckpt_every = scene.steps(scene.output.checkpoint_every, "[output] checkpoint_every")
+        self.dt_next = self.dt
 
-    @classmethod
-    def of(cls, scene: Scene) -> Plan:
-        ts = scene.time_scale
-        return cls(scene.time.dt / ts, scene.steps(scene.time.end, "[time] end"),
-                   scene.steps(scene.output.every, "[output] every"),
-                   scene.steps(scene.output.checkpoint_every, "[output] checkpoint_every"), ts)
+    def done(self, state: VesicleState) -> bool:
+        return state.step >= self.n_total
+
+    def is_output(self, state: VesicleState) -> bool:
+        return state.step % self.out_every == 0 or state.step == self.n_total
+
+    def is_checkpoint(self, state: VesicleState) -> bool:
+        return state.step % self.ckpt_every == 0
+
+    def on_output_grid(self, step: int, t: float) -> bool:
+        """Whether a row (step, reported t) is one of the regular outputs."""
+        return step % self.out_every == 0
+
+    def progress(self, state: VesicleState) -> int:
+        return state.step
+
+    @property
+    def progress_total(self) -> int:
+        return self.n_total
+
+    def advance(self, stepper: Stepper, state: VesicleState):
+        new, info = stepper.advance(state, self.dt)
+        return new, info, [Attempt(state.t, self.dt, info.error_estimate, "accepted")]
+
+
+class AdaptiveSchedule:
+    """Steps from the local error estimate (:func:`vesifem.dynamics.stepper.advance_adaptive`);
+    every step that would pass an output time (a multiple of ``every``), a checkpoint time or
+    the end is clipped to end exactly there."""
+
+    def __init__(self, scene: Scene, dt_next: float | None = None):
+        self.time_scale = ts = scene.time_scale
+        t = scene.time
+        self.t_end = t.end / ts
+        self.every = scene.output.every / ts
+        self.ckpt = scene.output.checkpoint_every / ts
+        self.control = StepControl(t.tol, t.dt_min / ts, t.dt_max / ts)
+        self.dt_next = t.dt / ts if dt_next is None or not np.isfinite(dt_next) else dt_next
+
+    @staticmethod
+    def _on(t: float, period: float) -> bool:
+        k = round(t / period)
+        return k > 0 and abs(t - k * period) <= 1e-9 * period
+
+    @staticmethod
+    def _next(t: float, period: float) -> float:
+        return (np.floor(t / period + 1e-9) + 1) * period
+
+    def done(self, state: VesicleState) -> bool:
+        return state.t >= self.t_end * (1 - 1e-12)
+
+    def is_output(self, state: VesicleState) -> bool:
+        return self._on(state.t, self.every) or self.done(state)
+
+    def is_checkpoint(self, state: VesicleState) -> bool:
+        return self._on(state.t, self.ckpt)
+
+    def on_output_grid(self, step: int, t: float) -> bool:
+        return self._on(t / self.time_scale, self.every)
+
+    def progress(self, state: VesicleState) -> int:
+        return int(np.floor(state.t / self.every + 1e-9))
+
+    @property
+    def progress_total(self) -> int:
+        return int(np.ceil(self.t_end / self.every - 1e-9))
+
+    def advance(self, stepper: Stepper, state: VesicleState):
+        stop = min(self._next(state.t, self.every), self._next(state.t, self.ckpt), self.t_end)
+        new, info, self.dt_next, attempts = advance_adaptive(stepper, state, self.dt_next, stop,
+                                                             self.control)
+        return new, info, attempts
+
+
+def schedule(scene: Scene, dt_next: float | None = None) -> FixedSchedule | AdaptiveSchedule:
+    """The step schedule of a scene (``dt_next``: the adaptive step to resume with)."""
+    return AdaptiveSchedule(scene, dt_next) if scene.time.adaptive else FixedSchedule(scene)
 
 
 def _model_kwargs(scene: Scene) -> dict[str, Any]:
@@ -163,7 +236,8 @@ def _signals():
 class _Run:
     """The state of one run between steps: what to write, when, and the summary."""
 
-    def __init__(self, scene: Scene, plan: Plan, mesh: SurfaceMesh, op: SurfaceOperator,
+    def __init__(self, scene: Scene, plan: FixedSchedule | AdaptiveSchedule, mesh: SurfaceMesh,
+                 op: SurfaceOperator,
                  out: Path | None, progress: bool, t_start: float):
         self.scene, self.plan, self.mesh, self.op, self.out = scene, plan, mesh, op, out
         self.t_start = t_start
@@ -171,6 +245,8 @@ class _Run:
         self.rows: list[dict] = []
         self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0}
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
+        self.last_dt = 0.0
+        self.rejected = 0
         self.summary: dict = {"scene": scene.to_dict(), "versions": versions(),
                               "status": "running", "time_unit": scene.time_label}
 
@@ -185,8 +261,10 @@ class _Run:
             self.summary["resumed_from_step"] = self.state.step
             logger.info("resuming at step %d (t = %g)", self.state.step,
                         self.state.t * plan.time_scale)
+            self.plan = plan = schedule(scene, self.history.dt_next)
         else:
             self.state, self.history = _initial_state(scene, self.mesh, op)
+        self.rejected = int(self.history.rejected)
         m = scene.model
         self.model = VesicleModel(op, wall=m.wall, shear_rate=scene.shear_rate,
                                   **_model_kwargs(scene))
@@ -197,15 +275,17 @@ class _Run:
         monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, self.history.area0,
                           self.history.volume0, face_normals(P, np.asarray(self.mesh.corners)))
         h = self.history
-        corrections = Corrections(m.regularize * scene.time.dt,
+        corrections = Corrections(m.regularize * plan.time_scale,
                                   h.area0 if m.area_correction else None,
                                   h.volume0 if m.volume_correction else None)
         self.stepper = Stepper(self.model, scene.time.integrator, corrections, monitor,
                                plan.time_scale, scene.time.trap_tol, scene.time.trap_maxiter)
-        self.writer = (Writer(self.out, scene, self.mesh, plan.out_every,
-                              self.state.step if resume else None)
+        self.writer = (Writer(self.out, scene, self.mesh, plan.on_output_grid,
+                              (self.state.step, self.state.t * plan.time_scale) if resume
+                              else None)
                        if self.out is not None else None)
-        if self.state.step % plan.out_every == 0:
+        if self.state.step == 0 or plan.on_output_grid(self.state.step,
+                                                       self.state.t * plan.time_scale):
             self.pending_frame = (self.state.step, self.state.t * plan.time_scale, P)
         if not resume:
             self.checkpoint()
@@ -216,10 +296,10 @@ class _Run:
         if self.out is None:
             return
         t0 = time.perf_counter()
-        h = self.history
         ref = self.model.reference_area
-        self.history = History(h.area0, h.volume0, h.h_prev, h.t_prev, h.e_prev,
-                               ref if ref is not None else np.nan)
+        self.history = replace(self.history,
+                               reference_area=ref if ref is not None else np.nan,
+                               dt_next=self.plan.dt_next, rejected=self.rejected)
         save_checkpoint(self.out / "checkpoint.npz", self.state, self.history)
         self.model.invalidate_preconditioner()
         self.timing["io"] += time.perf_counter() - t0
@@ -253,7 +333,9 @@ class _Run:
                    min_angle_deg=amin, edge_ratio=ratio, gmres_iterations=info.gmres_iterations,
                    solver_residual=info.gmres_residual, step_seconds=t_step,
                    bending_s=info.timings.get("bending", 0.0), bem_s=info.timings.get("bem", 0.0),
-                   tension_s=info.timings.get("tension", 0.0), io_s=0.0)
+                   tension_s=info.timings.get("tension", 0.0), io_s=0.0,
+                   dt=self.last_dt * self.plan.time_scale, rejected=self.rejected,
+                   error_estimate=info.error_estimate)
         self.pending_frame = (st.step, t_rep, P)
         if self.writer is not None:
             row["io_s"] = time.perf_counter() - t_io
@@ -262,7 +344,7 @@ class _Run:
         self.progress.postfix.update(beta=f"{s.beta:+.4f}", h=f"{s.height:.3f}")
         rate = (abs(energy - h.e_prev) / (t_rep - h.t_prev) / energy
                 if np.isfinite(h.e_prev) and t_rep > h.t_prev else np.inf)
-        self.history = History(h.area0, h.volume0, s.height, t_rep, energy, h.reference_area)
+        self.history = replace(h, h_prev=s.height, t_prev=t_rep, e_prev=energy)
         self.timing["io"] += time.perf_counter() - t_io
         er = self.scene.stop.energy_rate
         if er > 0 and rate < er:
@@ -273,24 +355,28 @@ class _Run:
     # -- the loop --------------------------------------------------------------------------
     def loop(self, max_steps: int | None) -> None:
         plan = self.plan
-        self.progress = Progress(plan.n_total, self.state.step, self.scene.name,
-                                 self.show_progress)
+        self.progress = Progress(plan.progress_total, plan.progress(self.state),
+                                 self.scene.name, self.show_progress)
         try:
-            while self.state.step < plan.n_total and (max_steps is None
-                                                      or self.state.step < max_steps):
+            while not plan.done(self.state) and (max_steps is None
+                                                 or self.state.step < max_steps):
                 t0 = time.perf_counter()
-                self.state, info = self.stepper.advance(self.state, plan.dt)
+                before = self.state
+                self.state, info, attempts = plan.advance(self.stepper, self.state)
+                self.last_dt = self.state.t - before.t
+                self.rejected += sum(a.outcome != "accepted" for a in attempts)
+                if self.writer is not None:
+                    self.writer.attempts(attempts, plan.time_scale)
                 self.write_pending_frame(info.field)
                 for k in self.timing:
                     self.timing[k] += info.timings.get(k, 0.0)
-                step = self.state.step
                 stop = False
-                if step % plan.out_every == 0 or step == plan.n_total:
+                if plan.is_output(self.state):
                     stop = self.record(info, time.perf_counter() - t0)
-                self.progress.update()
+                self.progress.update(plan.progress(self.state))
                 if stop:
                     break
-                if step % plan.ckpt_every == 0:
+                if plan.is_checkpoint(self.state):
                     self.checkpoint()
         finally:
             self.progress.close()
@@ -299,6 +385,23 @@ class _Run:
         """The last output state's frame: one more (explicit) solve at that shape."""
         if self.pending_frame is not None and self.writer is not None and self.scene.output.vtu:
             self.write_pending_frame(self.model.solve(self.state.points, self.state.tension))
+
+    def _step_statistics(self) -> dict:
+        """Accepted and rejected steps and the accepted step sizes (reported units) of the
+        whole run (steps.csv), or of this process without an output directory."""
+        if self.out is not None and (self.out / "steps.csv").exists():
+            att = read_csv(self.out / "steps.csv")
+            acc = np.array([float(a["dt"]) for a in att if a["outcome"] == "accepted"])
+            rejected = [a["outcome"] for a in att if a["outcome"] != "accepted"]
+        else:
+            acc, rejected = np.array([self.last_dt * self.plan.time_scale]), []
+        out: dict = {"adaptive": self.scene.time.adaptive, "accepted": int(acc.size),
+                     "rejected": len(rejected),
+                     "rejected_by": {r: rejected.count(r) for r in sorted(set(rejected))}}
+        if acc.size:
+            out.update(dt_min=float(acc.min()), dt_median=float(np.median(acc)),
+                       dt_max=float(acc.max()))
+        return out
 
     def finish(self, status: str, error: SimulationError | None = None) -> dict:
         s = self.summary
@@ -316,6 +419,7 @@ class _Run:
         s["t_final"] = float(st.t * self.plan.time_scale) if st is not None else 0.0
         s["wall_seconds"] = time.perf_counter() - self.t_start
         s["timings_seconds"] = self.timing
+        s["time_stepping"] = self._step_statistics()
         if self.out is not None:
             atomic_write(self.out / "summary.json", json.dumps(s, indent=1, default=float))
             if st is not None:
@@ -360,7 +464,7 @@ def run(scene: Scene, out=None, resume: bool = False, progress: bool = True,
     """
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
-    plan = Plan.of(scene)
+    plan = schedule(scene)
     mesh, op = _build(scene)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

@@ -22,9 +22,15 @@ Example (demos/scenes/wall_shear.toml)::
                              # regularize × dt (the fraction moved per step) must be <= 0.5
 
     [time]
-    integrator = "semi-implicit"   # "euler", "rk2", "trapezoidal", "semi-implicit"
-    dt = 0.05                # time step in reported units (γ̇t for Ca > 0, t for Ca = 0)
+    integrator = "semi-implicit-2" # "euler", "rk2", "trapezoidal", "semi-implicit",
+                                   # "semi-implicit-2" (second order)
+    dt = 0.05                # time step in reported units (γ̇t for Ca > 0, t for Ca = 0);
+                             # with adaptive = true the first step
     end = 12.0               # end time, same units
+    adaptive = true          # step size from a local error estimate (step doubling)
+    tol = 1e-3               # local error per step (max nodal displacement, R0 units)
+    dt_min = 1e-5            # a step below this (reported units) is a fault ("dt-min")
+    dt_max = 0.5
 
     [output]
     every = 0.5              # diagnostics row and VTU frame interval (reported units)
@@ -95,6 +101,10 @@ class TimeSpec:
     end: float = 1.0
     trap_tol: float = 1e-6
     trap_maxiter: int = 30
+    adaptive: bool = False
+    tol: float = 1e-3
+    dt_min: float = 1e-5
+    dt_max: float = 0.5
 
 
 @dataclass
@@ -228,7 +238,9 @@ class Scene:
             raise SceneError(f"[model] regularize > 0 is not available for {m.operator}: the "
                              "umbrella smoothing of the vertices is only as accurate as the "
                              "vertex mesh and would spoil the curved geometry")
-        for what, dt in (("[time] dt", t.dt), ("[shape] relax_dt", self.relax_dt_reported)):
+        biggest = max(t.dt, t.dt_max) if t.adaptive else t.dt
+        for what, dt in (("[time] dt" + (" / dt_max" if t.adaptive else ""), biggest),
+                         ("[shape] relax_dt", self.relax_dt_reported)):
             if m.regularize * dt > 0.5:
                 raise SceneError(f"[model] regularize = {m.regularize:g} with {what} = {dt:g} "
                                  f"moves the mesh by a fraction {m.regularize * dt:g} > 0.5 of "
@@ -242,6 +254,10 @@ class Scene:
             raise SceneError(f"[time] need 0 < dt <= end, got dt = {t.dt}, end = {t.end}")
         if t.trap_tol <= 0 or t.trap_maxiter < 1:
             raise SceneError("[time] trap_tol must be > 0 and trap_maxiter >= 1")
+        if t.adaptive and not (t.tol > 0 and 0 < t.dt_min <= t.dt <= t.dt_max):
+            raise SceneError(f"[time] adaptive stepping needs tol > 0 and 0 < dt_min <= dt <= "
+                             f"dt_max, got tol = {t.tol}, dt_min = {t.dt_min}, dt = {t.dt}, "
+                             f"dt_max = {t.dt_max}")
         if o.every <= 0 or o.checkpoint_every <= 0:
             raise SceneError("[output] every and checkpoint_every must be > 0")
         if st.area_tol <= 0 or st.volume_tol <= 0 or st.min_gap < 0:

@@ -91,56 +91,86 @@ class SaddleSystem:
         return np.block([[A, self.G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
 
 
-class LaggedFactorisation:
-    """Dense LU of the saddle system at an earlier step, used as the GMRES preconditioner.
+@dataclass
+class _Factorisation:
+    lu: tuple
+    dt: float
+    n: int
+    age: int = 0
 
-    It is rebuilt when the step size or the size changes, after ``refactor_every`` uses, when
-    the previous solve needed more than ``refactor_iterations`` GMRES iterations, or after
-    :meth:`invalidate` (the run calls it at every checkpoint, so that a resumed run refactorises
-    at the same step as an uninterrupted one and ends bitwise identically).
+
+class LaggedFactorisation:
+    """Dense LU factorisations of the saddle system at earlier steps, used as GMRES
+    preconditioners.
+
+    One factorisation serves every step size within a factor ``dt_ratio`` of its own (GMRES
+    absorbs the difference in a few iterations), so that the two step sizes of
+    ``semi-implicit-2`` (dt and dt/2) and the slowly varying steps of adaptive stepping reuse
+    at most ``keep`` factorisations instead of factorising at every change. A factorisation is
+    rebuilt after ``refactor_every`` uses, when a solve with it needed more than
+    ``refactor_iterations`` GMRES iterations, or after :meth:`invalidate` (the run calls it at
+    every checkpoint, so that a resumed run refactorises at the same step as an uninterrupted
+    one and ends bitwise identically).
 
     Args:
         refactor_every: uses of one factorisation before it is rebuilt.
-        refactor_iterations: GMRES iterations beyond which the next step rebuilds it.
+        refactor_iterations: GMRES iterations beyond which it is rebuilt.
+        dt_ratio: largest ratio of step sizes one factorisation serves.
+        keep: factorisations kept at most.
     """
 
-    def __init__(self, refactor_every: int = 20, refactor_iterations: int = 8):
+    def __init__(self, refactor_every: int = 20, refactor_iterations: int = 8,
+                 dt_ratio: float = 1.5, keep: int = 2):
         self.refactor_every = int(refactor_every)
         self.refactor_iterations = int(refactor_iterations)
-        self._lu: tuple | None = None
-        self._key: tuple | None = None
-        self._age = 0
+        self.dt_ratio = float(dt_ratio)
+        self.keep = int(keep)
+        self._entries: list[_Factorisation] = []
+        self._current: _Factorisation | None = None
         self.factorisations = 0
 
     def invalidate(self) -> None:
         """The next call of :meth:`preconditioner` refactorises."""
-        self._lu = None
+        self._entries = []
+        self._current = None
 
-    def is_stale(self, key: tuple) -> bool:
-        return self._lu is None or self._key != key or self._age >= self.refactor_every
+    def _find(self, dt: float, n: int) -> _Factorisation | None:
+        for e in self._entries:
+            if e.n == n and max(dt / e.dt, e.dt / dt) <= self.dt_ratio * (1 + 1e-12) \
+                    and e.age < self.refactor_every:
+                return e
+        return None
 
-    def preconditioner(self, system: SaddleSystem, key: tuple) -> tuple[sla.LinearOperator,
-                                                                        bool]:
-        """The preconditioner for ``system`` and whether it was factorised just now.
-
-        Args:
-            system: the current saddle system.
-            key: what the factorisation depends on besides the slowly changing geometry
-                (step size, size).
-        """
-        fresh = self.is_stale(key)
-        if fresh:
-            self._lu = dense_la.lu_factor(system.dense(), check_finite=True)
-            self._key = key
-            self._age = 0
+    def preconditioner(self, system: SaddleSystem, dt: float) -> tuple[sla.LinearOperator,
+                                                                       bool]:
+        """The preconditioner for ``system`` at step size ``dt`` and whether it was factorised
+        just now."""
+        entry = self._find(dt, system.n)
+        fresh = entry is None
+        if entry is None:
+            self._entries = [e for e in self._entries
+                             if not (e.n == system.n and max(dt / e.dt, e.dt / dt)
+                                     <= self.dt_ratio * (1 + 1e-12))]
+            entry = _Factorisation(dense_la.lu_factor(system.dense(), check_finite=True), dt,
+                                   system.n)
+            self._entries = (self._entries + [entry])[-self.keep:]
             self.factorisations += 1
-        lu = self._lu
+        self._current = entry
+        lu = entry.lu
         P = sla.LinearOperator((system.size,) * 2, dtype=np.float64,
                                matvec=lambda r: dense_la.lu_solve(lu, r))
         return P, fresh
 
+    def discard_current(self) -> None:
+        """Drop the factorisation just used (it failed: the next call rebuilds it)."""
+        self._entries = [e for e in self._entries if e is not self._current]
+        self._current = None
+
     def record(self, iterations: int) -> None:
-        """Count one use; schedule a rebuild if it needed too many iterations."""
-        self._age += 1
+        """Count one use of the current factorisation; retire it if it needed too many
+        iterations."""
+        if self._current is None:
+            return
+        self._current.age += 1
         if iterations > self.refactor_iterations:
-            self._age = self.refactor_every
+            self._current.age = self.refactor_every
