@@ -17,14 +17,17 @@ fluid; Loop control points with the velocity coefficients). ``dt`` is in simulat
   current surface and solved implicitly together with the tension constraint
   (:meth:`VesicleModel.solve_semi_implicit`); first order, the step is limited by accuracy,
   not by the h³ stiffness.
-* ``semi-implicit-2``: Richardson extrapolation of ``semi-implicit``,
-  X_{n+1} = 2 X_{1/2,1/2} - X_1 (two half steps against one full step): second order. Each
-  sub-step keeps the local inextensibility constraint (D v = 0 at every tension node) of its
-  own geometry. The extrapolation of the linearly implicit Euler step has the stability
-  function R(z) = 2/(1 - z/2)² - 1/(1 - z) for the implicit (bending) part, |R| < 1 on the
-  whole negative axis and R(-∞) = 0, so its step is limited by accuracy as the first-order
-  scheme's. It costs three semi-implicit solves per step and gives, for free, the local error
-  estimate |X_{1/2,1/2} - X_1| of the first-order solution used by adaptive stepping.
+* ``semi-implicit-2``: variable-step semi-implicit BDF2 (SBDF2). With ω = dt_n/dt_{n-1},
+  a = (1 + ω)/(1 + 2ω), the extrapolated geometry X* = (1 + ω)X_n - ωX_{n-1} and
+  Y = a[(1 + ω)X_n - ω²/(1 + ω) X_{n-1}], the step is X_{n+1} = Y + a dt v, where v solves the
+  semi-implicit saddle system at X* with the bending force at X_{n+1} linearised about X*
+  (:meth:`VesicleModel.solve_semi_implicit` with w = a, d = Y - X*); the constraint D v = 0
+  holds at every tension node of X*. Second order; BDF2 is L-stable and, as a multistep
+  method, keeps its order on stiff problems where one-step extrapolation schemes lose it
+  (measured here: Richardson-extrapolated semi-implicit Euler fell to order 1.1-1.3 once the
+  step exceeds the explicit limit). One saddle solve per step. Its first two steps are
+  Richardson extrapolations of ``semi-implicit``; its local error estimate is Milne's device,
+  2/11 |X_{n+1} - X_pred| with X_pred the quadratic extrapolation of the last three states.
 
 Every integrator also offers :meth:`Integrator.step_with_error`: the step with a local error
 estimate (max nodal displacement difference, R0 units), by step doubling for the plain schemes
@@ -188,10 +191,13 @@ class SemiImplicit(Integrator):
         return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual, timings=f0.timings)
 
 
-class SemiImplicit2(Integrator):
-    """Richardson extrapolation of :class:`SemiImplicit` (module docstring)."""
+class RichardsonSemiImplicit(Integrator):
+    """Richardson extrapolation of :class:`SemiImplicit`, 2 X_{1/2,1/2} - X_1, with the
+    estimate |X_{1/2,1/2} - X_1| of the first-order solution's local error: the start-up steps
+    of :class:`SBDF2` (second order where the step resolves the stiff modes; beyond, it loses
+    order, like every extrapolation or Rosenbrock-type one-step scheme)."""
 
-    name, order = "semi-implicit-2", 2
+    name, order = "semi-implicit-richardson", 2
     uses_saddle_lu = True
     base = SemiImplicit()
 
@@ -212,8 +218,49 @@ class SemiImplicit2(Integrator):
         return self.step_with_error(model, state, dt, options)
 
 
+#: BDF2's error constant and that of the quadratic extrapolation: the local error of a step is
+#: about C/(1 - C) (X_{n+1} - X_pred) with C = -2/9 (Milne's device), 2/11 of the difference.
+_MILNE = 2.0 / 11.0
+
+
+class SBDF2(Integrator):
+    """Variable-step semi-implicit BDF2 (module docstring)."""
+
+    name, order = "semi-implicit-2", 2
+    uses_saddle_lu = True
+    startup = RichardsonSemiImplicit()
+    startup_steps = 2
+
+    def step(self, model, state, dt, options):
+        return self.step_with_error(model, state, dt, options)
+
+    def step_with_error(self, model, state, dt, options):
+        X0 = np.asarray(state.points)
+        if len(state.past) < self.startup_steps:
+            new, info = self.startup.step_with_error(model, state, dt, options)
+            past = ((state.t, X0),) + state.past[:1]
+            return VesicleState(new.points, new.tension, new.t, new.step, past), info
+        t1, X1 = state.past[0]
+        w = dt / (state.t - t1)
+        a = (1.0 + w) / (1.0 + 2.0 * w)
+        Xs = (1.0 + w) * X0 - w * np.asarray(X1)
+        Y = a * ((1.0 + w) * X0 - (w * w / (1.0 + w)) * np.asarray(X1))
+        f = model.solve_semi_implicit(Xs, dt, state.tension, weight=a, displacement=Y - Xs)
+        X = Y + (a * dt) * f.velocity
+        info = StepInfo(f, f.gmres_iterations, f.gmres_residual, timings=f.timings)
+        if len(state.past) >= 2:
+            t2, X2 = state.past[1]
+            ts, tn = (t2, t1, state.t), state.t + dt
+            pred = sum(np.asarray(Xk) * np.prod([(tn - tj) / (tk - tj)
+                                                 for j, tj in enumerate(ts) if j != k])
+                       for k, (tk, Xk) in enumerate(zip(ts, (X2, X1, X0))))
+            info.error_estimate = _MILNE * float(np.abs(X - pred).max())
+        past = ((state.t, X0),) + state.past[:1]
+        return VesicleState(X, f.tension, state.t + dt, state.step + 1, past), info
+
+
 _REGISTRY: dict[str, Integrator] = {i.name: i for i in (Euler(), Heun(), Trapezoidal(),
-                                                       SemiImplicit(), SemiImplicit2())}
+                                                       SemiImplicit(), SBDF2())}
 INTEGRATORS = tuple(_REGISTRY)
 
 

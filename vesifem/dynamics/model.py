@@ -189,20 +189,31 @@ class VesicleModel:
         """Make the next semi-implicit step refactorise its preconditioner."""
         self.preconditioner.invalidate()
 
-    def solve_semi_implicit(self, X: np.ndarray, dt: float,
-                            gamma0: np.ndarray | None = None) -> VelocityField:
-        """Velocity of the semi-implicit step X_{n+1} = X_n + dt v (see
+    def solve_semi_implicit(self, X: np.ndarray, dt: float, gamma0: np.ndarray | None = None,
+                            weight: float = 1.0,
+                            displacement: np.ndarray | None = None) -> VelocityField:
+        """Velocity v of a linearly implicit step that ends at X + d + w dt v (see
         :mod:`vesifem.dynamics.integrators` and :mod:`vesifem.dynamics.semi_implicit`).
 
-        The bending force is linearised at X_n with B = M⁻¹K M⁻¹K, M the operator's own mass
-        matrix (``SurfaceState.mass``: consistent for loop, fem-p1 and fem-p2, lumped for
-        fem-p1-lumped; for Loop it must be the consistent one: a lumped M misses the
-        high-frequency stiffness of the smooth basis on mesh-scale modes, which then blow up).
-        The saddle system is solved by GMRES (matrix-free: one dense G product and a few
-        sparse solves per iteration) preconditioned with the dense LU of the same system at an
-        earlier step (:class:`~vesifem.dynamics.semi_implicit.LaggedFactorisation`). The
-        returned ``velocity`` is v, ``bending_force`` f^κ(X_n) and ``collocation_velocity``
-        v∞ + G(f^κ(X_n) - dt κ B v + f^γ).
+        Everything is evaluated at the geometry X; the bending force at the end of the step is
+        linearised about X, f^κ(X + d + w dt v) ≈ f^κ(X) - κ B (d + w dt v), with
+        B = M⁻¹K M⁻¹K, M the operator's own mass matrix (``SurfaceState.mass``: consistent for
+        loop, fem-p1 and fem-p2, lumped for fem-p1-lumped; for Loop it must be the consistent
+        one: a lumped M misses the high-frequency stiffness of the smooth basis on mesh-scale
+        modes, which then blow up). The semi-implicit Euler step is w = 1, d = 0; the SBDF2
+        step evaluates at the extrapolated geometry with its own w and d. The saddle system is
+        solved by GMRES (matrix-free: one dense G product and a few sparse solves per
+        iteration) preconditioned with the dense LU of the same system at an earlier step
+        (:class:`~vesifem.dynamics.semi_implicit.LaggedFactorisation`). The returned
+        ``velocity`` is v, ``bending_force`` f^κ(X) and ``collocation_velocity``
+        v∞ + G(f^κ(X) - κB(d + w dt v) + f^γ).
+
+        Args:
+            X: (N, 3) the geometry of the operators (points).
+            dt: the step (simulation time).
+            gamma0: unused (the saddle solve is preconditioned, not warm-started).
+            weight: w.
+            displacement: d (N, 3), or None for 0.
 
         Raises:
             SolverError: GMRES did not converge, even with a fresh factorisation.
@@ -215,15 +226,18 @@ class VesicleModel:
         t1 = time.perf_counter()
         G = self.single_layer_matrix(X)
         t2 = time.perf_counter()
+        kappa = self.op.kappa
         system = SaddleSystem(G, K, mass, state.divergence.tocsr(), self.values3,
-                              dt * self.op.kappa)
+                              weight * dt * kappa)
+        f_lin = state.force if displacement is None else \
+            state.force - kappa * system.bilaplacian(np.asarray(displacement))
         xc = self.collocation_points(X)
-        rhs = np.concatenate([self.background(xc).ravel() + G @ state.force.ravel(),
+        rhs = np.concatenate([self.background(xc).ravel() + G @ f_lin.ravel(),
                               self.area_rhs(X)])
-        r, fresh = self._solve_saddle(system, rhs, dt)
+        r, fresh = self._solve_saddle(system, rhs, weight * dt)
         v, gamma = system.split(r.x)
         f_gamma = system.tension_force(gamma)
-        f_bend_new = state.force - system.dt_kappa * system.bilaplacian(v)
+        f_bend_new = f_lin - system.dt_kappa * system.bilaplacian(v)
         u = self.background(xc) + (G @ (f_bend_new + f_gamma).ravel()).reshape(-1, 3)
         t3 = time.perf_counter()
         return VelocityField(v.copy(), u, gamma.copy(), state.force, f_gamma, state,

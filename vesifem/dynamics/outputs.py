@@ -36,7 +36,7 @@ COLUMNS = ["t", "step", "area", "volume", "reduced_volume", "energy", "L1", "L2"
            "bending_s", "bem_s", "tension_s", "io_s", "dt", "rejected", "error_estimate"]
 
 #: Columns of steps.csv: every attempted step (reported units) and its outcome.
-STEP_COLUMNS = ["t", "dt", "error_estimate", "outcome"]
+STEP_COLUMNS = ["t", "dt", "error_estimate", "outcome", "beta"]
 
 
 def atomic_write(path: Path, data: bytes | str) -> None:
@@ -87,14 +87,19 @@ class History:
 
 def save_checkpoint(path: Path, state: VesicleState, history: History) -> None:
     buf = io.BytesIO()
+    n = state.points.shape
     np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
+             past_t=np.array([t for t, _ in state.past], dtype=np.float64),
+             past_points=np.array([p for _, p in state.past]).reshape(-1, *n),
              **asdict(history))
     atomic_write(path, buf.getvalue())
 
 
 def load_checkpoint(path: Path) -> tuple[VesicleState, History]:
     with np.load(path, allow_pickle=False) as ck:
-        state = VesicleState(ck["points"], ck["tension"], float(ck["t"]), int(ck["step"]))
+        past = tuple(zip(ck["past_t"], ck["past_points"])) if "past_t" in ck.files else ()
+        state = VesicleState(ck["points"], ck["tension"], float(ck["t"]), int(ck["step"]),
+                             past)
         history = History(**{k: float(ck[k]) for k in History.__dataclass_fields__
                              if k in ck.files})
     return state, history
@@ -139,7 +144,8 @@ class Writer:
                     if kept(int(float(r["step"])), float(r["t"]))]
             if self.steps_path.exists():
                 attempts = [a for a in read_csv(self.steps_path)
-                            if float(a["t"]) < t0 - 1e-12 * max(1.0, abs(t0))]
+                            if a["outcome"] == "initial"
+                            or float(a["t"]) < t0 - 1e-12 * max(1.0, abs(t0))]
             if self.series_path.exists():
                 s = json.loads(self.series_path.read_text())
                 self.frames = [fr for fr in s.get("files", []) if kept(fr["step"], fr["time"])]
@@ -151,12 +157,14 @@ class Writer:
                 w.writerows(rows)
         atomic_write(out / "scene.toml", scene.to_toml())
 
-    def attempts(self, attempts, time_scale: float) -> None:
-        """Append attempted steps (:class:`vesifem.dynamics.stepper.Attempt`)."""
+    def attempts(self, attempts, time_scale: float, beta: float) -> None:
+        """Append attempted steps (:class:`vesifem.dynamics.stepper.Attempt`); ``beta``: the
+        shape parameter after the accepted one (the last)."""
         with open(self.steps_path, "a", newline="") as f:
             w = csv.writer(f)
             for a in attempts:
-                w.writerow([a.t * time_scale, a.dt * time_scale, a.error, a.outcome])
+                w.writerow([a.t * time_scale, a.dt * time_scale, a.error, a.outcome,
+                            beta if a.outcome in ("accepted", "initial") else ""])
 
     def row(self, row: dict) -> None:
         with open(self.csv_path, "a", newline="") as f:

@@ -247,6 +247,7 @@ class _Run:
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
         self.last_dt = 0.0
         self.rejected = 0
+        self.step_log: list = []  # (Attempt, β after it) of this process
         self.summary: dict = {"scene": scene.to_dict(), "versions": versions(),
                               "status": "running", "time_unit": scene.time_label}
 
@@ -288,6 +289,11 @@ class _Run:
                                                        self.state.t * plan.time_scale):
             self.pending_frame = (self.state.step, self.state.t * plan.time_scale, P)
         if not resume:
+            initial = Attempt(self.state.t, 0.0, np.nan, "initial")
+            beta0 = measures(P, self.mesh.triangles).beta
+            self.step_log.append((initial, beta0))
+            if self.writer is not None:
+                self.writer.attempts([initial], plan.time_scale, beta0)
             self.checkpoint()
 
     # -- pieces of a step ------------------------------------------------------------------
@@ -365,8 +371,12 @@ class _Run:
                 self.state, info, attempts = plan.advance(self.stepper, self.state)
                 self.last_dt = self.state.t - before.t
                 self.rejected += sum(a.outcome != "accepted" for a in attempts)
+                beta = measures(self.op.surface_points(self.state.points),
+                                self.mesh.triangles).beta
+                self.step_log.extend((a, beta if a.outcome == "accepted" else np.nan)
+                                     for a in attempts)
                 if self.writer is not None:
-                    self.writer.attempts(attempts, plan.time_scale)
+                    self.writer.attempts(attempts, plan.time_scale, beta)
                 self.write_pending_frame(info.field)
                 for k in self.timing:
                     self.timing[k] += info.timings.get(k, 0.0)
@@ -386,21 +396,34 @@ class _Run:
         if self.pending_frame is not None and self.writer is not None and self.scene.output.vtu:
             self.write_pending_frame(self.model.solve(self.state.points, self.state.tension))
 
-    def _step_statistics(self) -> dict:
-        """Accepted and rejected steps and the accepted step sizes (reported units) of the
-        whole run (steps.csv), or of this process without an output directory."""
+    def _attempts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """End times and β of the accepted steps, accepted step sizes (reported units), and
+        the outcomes of the rejected attempts, over the whole run (steps.csv) or this process
+        (no output directory)."""
+        ts = self.plan.time_scale
         if self.out is not None and (self.out / "steps.csv").exists():
             att = read_csv(self.out / "steps.csv")
-            acc = np.array([float(a["dt"]) for a in att if a["outcome"] == "accepted"])
-            rejected = [a["outcome"] for a in att if a["outcome"] != "accepted"]
+            acc = [a for a in att if a["outcome"] in ("accepted", "initial")]
+            t_end = np.array([float(a["t"]) + float(a["dt"]) for a in acc])
+            beta = np.array([float(a["beta"]) for a in acc])
+            dts = np.array([float(a["dt"]) for a in acc if a["outcome"] == "accepted"])
+            rejected = [a["outcome"] for a in att if a["outcome"] not in ("accepted", "initial")]
         else:
-            acc, rejected = np.array([self.last_dt * self.plan.time_scale]), []
-        out: dict = {"adaptive": self.scene.time.adaptive, "accepted": int(acc.size),
+            acc2 = [(a, b) for a, b in self.step_log if a.outcome in ("accepted", "initial")]
+            t_end = np.array([(a.t + a.dt) * ts for a, _ in acc2])
+            beta = np.array([b for _, b in acc2])
+            dts = np.array([a.dt * ts for a, _ in acc2 if a.outcome == "accepted"])
+            rejected = [a.outcome for a, _ in self.step_log
+                        if a.outcome not in ("accepted", "initial")]
+        return t_end, beta, dts, rejected
+
+    def _step_statistics(self, dts: np.ndarray, rejected: list[str]) -> dict:
+        out: dict = {"adaptive": self.scene.time.adaptive, "accepted": int(dts.size),
                      "rejected": len(rejected),
                      "rejected_by": {r: rejected.count(r) for r in sorted(set(rejected))}}
-        if acc.size:
-            out.update(dt_min=float(acc.min()), dt_median=float(np.median(acc)),
-                       dt_max=float(acc.max()))
+        if dts.size:
+            out.update(dt_min=float(dts.min()), dt_median=float(np.median(dts)),
+                       dt_max=float(dts.max()))
         return out
 
     def finish(self, status: str, error: SimulationError | None = None) -> dict:
@@ -413,13 +436,14 @@ class _Run:
         if self.out is not None and (self.out / "diagnostics.csv").exists():
             diag = read_diagnostics(self.out / "diagnostics.csv")
         st = getattr(self, "state", None)
-        s["transition_time"] = (transition_time(diag["t"], diag["beta"])
-                                if diag and len(diag["t"]) > 1 else None)
+        t_end, beta, dts, rejected = self._attempts()
+        # t_tr from β after every accepted step (finer than the rows), from t = 0
+        s["transition_time"] = transition_time(t_end, beta) if t_end.size > 1 else None
         s["steps"] = int(st.step) if st is not None else 0
         s["t_final"] = float(st.t * self.plan.time_scale) if st is not None else 0.0
         s["wall_seconds"] = time.perf_counter() - self.t_start
         s["timings_seconds"] = self.timing
-        s["time_stepping"] = self._step_statistics()
+        s["time_stepping"] = self._step_statistics(dts, rejected)
         if self.out is not None:
             atomic_write(self.out / "summary.json", json.dumps(s, indent=1, default=float))
             if st is not None:
