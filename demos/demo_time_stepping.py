@@ -47,9 +47,12 @@ def wall_shear(level: int, integrator: str, dt: float, adaptive: bool = False,
     return Scene.from_dict({
         "shape": {"kind": "oblate", "reduced_volume": 0.635, "level": level,
                   "relax_time": 0.5, "relax_dt": 0.02},
+        # the drift corrections inside the solve (area relaxation, volume constraint), not
+        # as projections after each step: a projection of an O(1)-rate spatial drift is a
+        # splitting, first order in dt (measured: t_tr order 0.9 with projections, 2.6
+        # with the volume constraint, semi-implicit-2 at 162 nodes)
         "model": {"operator": "fem-p1-lumped", "wall": True, "height": 1.1, "ca": 2.0,
-                  "area_relaxation": 10.0, "volume_correction": True, "area_correction": True,
-                  "regularize": 2.0},
+                  "area_relaxation": 10.0, "volume_constraint": True, "regularize": 2.0},
         "time": {"integrator": integrator, "dt": dt, "end": end, "adaptive": adaptive,
                  "tol": tol if adaptive else 1e-3, "dt_max": 0.25},
         "output": {"every": 0.25, "checkpoint_every": end, "plots": False, "vtu": False}},

@@ -118,7 +118,8 @@ def test_relaxation_energy_decreases_and_invariants_hold(oblate_model):
 
 def test_integrator_orders_in_time(oblate_model):
     """Over a short interval, against a fine rk2 reference: euler and semi-implicit converge
-    at order 1, rk2 and the trapezoidal rule at order 2 (fitted)."""
+    at order 1, rk2, the trapezoidal rule and semi-implicit-2 (SBDF2 after two Richardson
+    start-up steps) at order 2 (fitted)."""
     op, P = oblate_model
     model = VesicleModel(op)
     T = 4e-4
@@ -135,6 +136,14 @@ def test_integrator_orders_in_time(oblate_model):
         ns = (2, 4, 8)
         err = [np.abs(final(method, n) - ref).max() for n in ns]
         assert fit_order([T / n for n in ns], err) == pytest.approx(order, abs=0.3), (method, err)
+    # semi-implicit-2 over a 10x longer interval (its errors at T = 4e-4 are at the GMRES
+    # tolerance); a multistep scheme started inside the initial layer of the mesh-scale modes
+    # reaches its order only after some steps (measured 0.6, 1.2, 1.7 from 4 to 32 steps)
+    T = 4e-3
+    ref = final("rk2", 256)
+    ns = (16, 32, 64)
+    err = [np.abs(final("semi-implicit-2", n) - ref).max() for n in ns]
+    assert fit_order([T / n for n in ns], err) == pytest.approx(2.0, abs=0.3), err
 
 
 def test_trapezoidal_iteration_failure_is_reported(oblate_model):
@@ -303,3 +312,88 @@ def test_transition_time_interpolation():
     t = np.array([0.0, 1.0, 2.0, 3.0])
     assert transition_time(t, np.array([-0.2, -0.1, 0.1, 0.2])) == pytest.approx(1.5)
     assert transition_time(t, np.array([-0.2, -0.1, -0.05, -0.01])) is None
+
+
+# -- second-order and adaptive stepping ------------------------------------------------------
+
+
+def relaxation(dt, **time):
+    return Scene.from_dict({
+        "shape": {"kind": "oblate", "reduced_volume": 0.635, "level": 2},
+        "model": {"operator": "fem-p1-lumped", "wall": False, "ca": 0.0,
+                  "area_relaxation": 10.0, "volume_constraint": True},
+        "time": {"integrator": "semi-implicit-2", "dt": dt, "end": 1.0, **time},
+        "output": {"every": 0.1, "checkpoint_every": 0.5, "plots": False, "vtu": False}},
+        name="relax")
+
+
+def test_semi_implicit_2_is_second_order_on_a_relaxation():
+    """Ca = 0 relaxation of the v = 0.635 oblate spheroid (162 nodes) to t = 1 at steps 0.05,
+    0.025, 0.0125 - up to 3.4 times the explicit limit (0.0149): the successive differences
+    of the shape at t = 1 (β and the axes L1, L3) fall at a fitted order >= 1.8 (measured
+    2.0-2.05 for β), without any reference solution; semi-implicit at order ≈ 1 (1.2). (The
+    energy is not used: its mesh-scale part, set by the tangential node distribution, does
+    not converge in dt for either scheme: differences 0.018, 0.018, 0.008 for semi-implicit-2
+    from dt = 0.1, while β converges.)"""
+    for method, lo, hi in (("semi-implicit-2", 1.8, 3.0), ("semi-implicit", 0.7, 1.4)):
+        res = [run(relaxation(dt, integrator=method), progress=False) for dt in
+               (0.05, 0.025, 0.0125)]
+        for col in ("beta", "L1", "L3"):
+            q = np.abs(np.diff([r.diagnostics[col][-1] for r in res]))
+            order = np.log2(q[0] / q[1])
+            assert lo <= order <= hi, (method, col, q, order)
+
+
+def test_adaptive_outputs_at_exact_times_and_resume_bitwise(tmp_path):
+    """Adaptive semi-implicit-2: rows at the exact output times (steps clipped to them), the
+    dt history in steps.csv and summary.json, and a run cut after 12 accepted steps resumes
+    from its checkpoint bitwise to the uninterrupted run's end."""
+    from vesifem.io.tables import read_csv
+
+    s = relaxation(0.02, adaptive=True, tol=1e-3, dt_max=0.2)
+    full = run(s, out=tmp_path / "full", progress=False)
+    d = full.diagnostics
+    assert np.allclose(d["t"], 0.1 * np.arange(1, 11), rtol=0, atol=1e-12)
+    steps = read_csv(tmp_path / "full" / "steps.csv")
+    acc = [a for a in steps if a["outcome"] == "accepted"]
+    ts = full.summary["time_stepping"]
+    assert ts["accepted"] == len(acc) == full.state.step and ts["dt_max"] <= 0.2 + 1e-12
+    assert max(float(a["error_estimate"]) for a in acc) <= 1e-3
+    assert len({round(float(a["dt"]), 9) for a in acc}) > 3  # the step really adapts
+    run(s, out=tmp_path / "cut", progress=False, max_steps=12)
+    resumed = run(s, out=tmp_path / "cut", resume=True, progress=False)
+    assert np.array_equal(resumed.state.points, full.state.points)
+    d2 = read_diagnostics(tmp_path / "cut" / "diagnostics.csv")
+    assert np.array_equal(d["beta"], d2["beta"]) and np.array_equal(d["dt"], d2["dt"])
+    assert read_csv(tmp_path / "cut" / "steps.csv") == steps
+
+
+def test_a_failed_adaptive_step_is_retried_smaller(tmp_path, monkeypatch):
+    """A step whose solve fails (SolverError forced on the 5th attempt) is rejected and
+    retried at a quarter of its size; the run completes. A tolerance no step can meet ends
+    with the fault "dt-min"."""
+    from vesifem.dynamics.integrators import integrator
+    from vesifem.io.tables import read_csv
+
+    integ = integrator("semi-implicit-2")
+    real = type(integ).step_with_error
+    calls = [0]
+
+    def flaky(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 5:
+            raise SolverError("forced failure")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(integ), "step_with_error", flaky)
+    res = run(relaxation(0.02, adaptive=True, tol=1e-3), out=tmp_path / "a", progress=False)
+    steps = read_csv(tmp_path / "a" / "steps.csv")
+    k = next(i for i, a in enumerate(steps) if a["outcome"] == "solver")
+    assert steps[k + 1]["outcome"] == "accepted"
+    assert float(steps[k + 1]["dt"]) == pytest.approx(0.25 * float(steps[k]["dt"]))
+    assert res.summary["time_stepping"]["rejected_by"]["solver"] == 1
+    monkeypatch.setattr(type(integ), "step_with_error", real)
+    with pytest.raises(SimulationError) as exc:
+        run(relaxation(0.02, adaptive=True, tol=1e-14, dt_min=1e-3), out=tmp_path / "b",
+            progress=False)
+    assert exc.value.reason == "dt-min"

@@ -35,7 +35,9 @@ import scipy.sparse.linalg as sla
 from vesifem import linalg
 from vesifem.bem import BemOptions
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
+from vesifem.dynamics.regularize import area_volume_gradients, flat_triangles
 from vesifem.dynamics.semi_implicit import LaggedFactorisation, SaddleSystem
+from vesifem.geometry import area_volume
 from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 
 logger = logging.getLogger(__name__)
@@ -53,10 +55,12 @@ class VelocityField:
         velocity: (N, 3) membrane velocity coefficients (node velocities; Loop: coefficients).
         collocation_velocity: (N, 3) velocities at the collocation points.
         tension: (n_t,) γ.
-        bending_force, tension_force: (N, 3) force densities on the fluid.
+        bending_force, tension_force: (N, 3) force densities on the fluid (tension_force
+            includes the pressure force of the volume constraint, where on).
         state: the operator's :class:`SurfaceState` (energy, mass, divergence).
         gmres_iterations, gmres_residual: of the tension solve.
         timings: seconds spent in "bending", "bem", "tension".
+        pressure: the volume constraint's multiplier p (0 without it).
     """
 
     velocity: np.ndarray
@@ -68,6 +72,7 @@ class VelocityField:
     gmres_iterations: int
     gmres_residual: float
     timings: dict = field(default_factory=dict)
+    pressure: float = 0.0
 
 
 class VesicleModel:
@@ -80,13 +85,20 @@ class VesicleModel:
             0: no background flow).
         viscosity: η.
         gmres_rtol: relative residual of the tension solve.
-        area_relaxation: α (1/simulation time) of the total-area drift correction (0: off).
+        area_relaxation: α (1/simulation time) of the total-area drift correction (0: off);
+            also the relaxation rate of the volume toward its reference when
+            ``volume_constraint`` is on.
+        volume_constraint: add the enclosed volume to the constraints: a uniform pressure p
+            (a force density -p M⁻¹∂V/∂X) makes dV/dt = ∂V/∂X · v = α (V0 - V) exactly, at
+            the same time level as the inextensibility (the collocated single layer alone
+            lets the volume drift at a rate set by the mesh, 3 % per unit time at 162 nodes).
         bem_options: quadrature options of the single layer.
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
                  viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
-                 bem_options: BemOptions | None = None, gmres_maxiter: int = 400):
+                 bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
+                 volume_constraint: bool = False):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
@@ -101,6 +113,8 @@ class VesicleModel:
         self.values3 = sp.kron(operator.values_matrix(), sp.eye(3), format="csr")
         self._buffer: np.ndarray | None = None
         self.reference_area: float | None = None
+        self.volume_constraint = bool(volume_constraint)
+        self.reference_volume: float | None = None
         self.preconditioner = LaggedFactorisation()
 
     # -- pieces --------------------------------------------------------------------------------
@@ -135,6 +149,26 @@ class VesicleModel:
             self.reference_area = A
         return self.area_relaxation * (self.reference_area / A - 1.0) * a
 
+    def constraints(self, X: np.ndarray, state: SurfaceState) -> tuple[sp.csr_matrix,
+                                                                          np.ndarray]:
+        """The constraint matrix C (n_c, 3N) and its targets r (n_c,): C v = r. C is the
+        surface divergence D (n_t rows) and, with the volume constraint, one more row
+        ∂V/∂X (V: the volume of the flat or curved triangles through the surface points)."""
+        D = state.divergence.tocsr()
+        r = self.area_rhs(X)
+        if not self.volume_constraint:
+            return D, r
+        P = self.op.surface_points(X)
+        tri = self.op.mesh.triangles
+        V = area_volume(P, tri)[1]
+        if self.reference_volume is None:
+            self.reference_volume = V
+        gP = area_volume_gradients(P, flat_triangles(tri))[1]
+        gX = np.asarray(self.op.values_matrix().T @ gP)
+        rV = self.area_relaxation * (self.reference_volume - V)
+        return (sp.vstack([D, sp.csr_matrix(gX.reshape(1, -1))], format="csr"),
+                np.concatenate([r, [rV]]))
+
     # -- the velocity --------------------------------------------------------------------------
     def solve(self, X: np.ndarray, gamma0: np.ndarray | None = None,
               state: SurfaceState | None = None) -> VelocityField:
@@ -156,33 +190,36 @@ class VesicleModel:
         G = self.single_layer_matrix(X)
         t2 = time.perf_counter()
         n = self.op.n_nodes
-        D = state.divergence
+        D, target = self.constraints(X, state)
         mass = state.solver if state.solver.is_direct else MassSolver(state.mass, "direct")
         Lsolve = self.op.coefficients_from_values
         xc = self.collocation_points(X)
         u_rhs = self.background(xc).ravel() + G @ state.force.ravel()
-        b = D @ Lsolve(u_rhs.reshape(n, 3)).ravel() - self.area_rhs(X)
+        b = D @ Lsolve(u_rhs.reshape(n, 3)).ravel() - target
 
         def T(g):  # D L⁻¹ G M⁻¹ Dᵀ γ
             mg = mass.solve((D.T @ g).reshape(n, 3))
             return D @ Lsolve((G @ mg.ravel()).reshape(n, 3)).ravel()
 
-        nt = D.shape[0]
-        Top = sla.LinearOperator((nt, nt), matvec=T, dtype=np.float64)
-        x0 = np.zeros(nt) if gamma0 is None or np.size(gamma0) != nt else np.asarray(gamma0)
+        nc, nt = D.shape[0], self.op.tension_nodes.size
+        Top = sla.LinearOperator((nc, nc), matvec=T, dtype=np.float64)
+        x0 = np.zeros(nc)
+        if gamma0 is not None and np.size(gamma0) == nt:
+            x0[:nt] = gamma0
         r = linalg.gmres(Top, b, self.gmres_rtol, x0=x0, restart=60, maxiter=self.gmres_maxiter)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the tension solve (GMRES) did not converge: relative residual "
                               f"{r.residual:.2e} after {r.iterations} iterations (tolerance "
                               f"{self.gmres_rtol:.1e})")
-        gamma = r.x
-        f_gamma = -mass.solve((D.T @ gamma).reshape(n, 3))
+        lam = r.x
+        f_gamma = -mass.solve((D.T @ lam).reshape(n, 3))
         u = self.background(xc) + (G @ (state.force + f_gamma).ravel()).reshape(n, 3)
         v = Lsolve(u)
         t3 = time.perf_counter()
-        return VelocityField(v, u, gamma, state.force, f_gamma, state, r.iterations,
+        return VelocityField(v, u, lam[:nt].copy(), state.force, f_gamma, state, r.iterations,
                              r.residual, {"bending": t1 - t0, "bem": t2 - t1,
-                                          "tension": t3 - t2})
+                                          "tension": t3 - t2},
+                             float(lam[nt]) if nc > nt else 0.0)
 
     # -- semi-implicit step ----------------------------------------------------------------
     def invalidate_preconditioner(self) -> None:
@@ -227,23 +264,24 @@ class VesicleModel:
         G = self.single_layer_matrix(X)
         t2 = time.perf_counter()
         kappa = self.op.kappa
-        system = SaddleSystem(G, K, mass, state.divergence.tocsr(), self.values3,
-                              weight * dt * kappa)
+        C, target = self.constraints(X, state)
+        system = SaddleSystem(G, K, mass, C, self.values3, weight * dt * kappa)
         f_lin = state.force if displacement is None else \
             state.force - kappa * system.bilaplacian(np.asarray(displacement))
         xc = self.collocation_points(X)
-        rhs = np.concatenate([self.background(xc).ravel() + G @ f_lin.ravel(),
-                              self.area_rhs(X)])
+        rhs = np.concatenate([self.background(xc).ravel() + G @ f_lin.ravel(), target])
         r, fresh = self._solve_saddle(system, rhs, weight * dt)
-        v, gamma = system.split(r.x)
-        f_gamma = system.tension_force(gamma)
+        v, lam = system.split(r.x)
+        f_gamma = system.tension_force(lam)
+        nt = self.op.tension_nodes.size
         f_bend_new = f_lin - system.dt_kappa * system.bilaplacian(v)
         u = self.background(xc) + (G @ (f_bend_new + f_gamma).ravel()).reshape(-1, 3)
         t3 = time.perf_counter()
-        return VelocityField(v.copy(), u, gamma.copy(), state.force, f_gamma, state,
+        return VelocityField(v.copy(), u, lam[:nt].copy(), state.force, f_gamma, state,
                              r.iterations, r.residual,
                              {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2,
-                              "factorised": float(fresh)})
+                              "factorised": float(fresh)},
+                             float(lam[nt]) if lam.size > nt else 0.0)
 
     def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray,
                       dt: float) -> tuple[linalg.KrylovResult, bool]:

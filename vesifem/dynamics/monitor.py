@@ -14,6 +14,7 @@ wall           a node on or below the wall y = 0
 gap            the gap to the wall below ``[stop] min_gap``
 solver         a linear or nonlinear solve did not converge, or a singular matrix
 memory         the machine ran out of memory
+dt-min         an adaptive step fell below ``[time] dt_min``
 mesh           the surface mesh became invalid for an operator
 interrupted    SIGINT or SIGTERM (the run is resumable from its last checkpoint)
 =============  =====================================================================
@@ -32,7 +33,7 @@ from vesifem.geometry.mesh import MeshError
 from vesifem.linalg import KrylovError
 
 REASONS = ("nan", "blow-up", "inverted", "area-drift", "volume-drift", "wall", "gap", "solver",
-           "memory", "mesh", "interrupted")
+           "memory", "dt-min", "mesh", "interrupted")
 
 
 class SimulationError(RuntimeError):

@@ -184,7 +184,7 @@ def schedule(scene: Scene, dt_next: float | None = None) -> FixedSchedule | Adap
 def _model_kwargs(scene: Scene) -> dict[str, Any]:
     m = scene.model
     return dict(viscosity=m.viscosity, gmres_rtol=m.gmres_rtol,
-                area_relaxation=m.area_relaxation)
+                area_relaxation=m.area_relaxation, volume_constraint=m.volume_constraint)
 
 
 def _build(scene: Scene) -> tuple[SurfaceMesh, SurfaceOperator]:
@@ -271,6 +271,7 @@ class _Run:
                                   **_model_kwargs(scene))
         if np.isfinite(self.history.reference_area):
             self.model.reference_area = self.history.reference_area
+        self.model.reference_volume = self.history.volume0
         self.summary["provenance"] = provenance(self.model.bem_options)
         P = op.surface_points(self.state.points)
         monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, self.history.area0,

@@ -18,6 +18,7 @@ Example (demos/scenes/wall_shear.toml)::
     area_relaxation = 10.0   # total-area drift correction rate (1/simulation time), 0 = off
     area_correction = true   # restore the total area after each step (smallest displacement)
     volume_correction = true # restore the volume after each step (smallest displacement)
+    volume_constraint = false  # or: the volume as a constraint of the solve (a pressure)
     regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off;
                              # regularize × dt (the fraction moved per step) must be <= 0.5
 
@@ -91,6 +92,7 @@ class ModelSpec:
     area_relaxation: float = 0.0
     area_correction: bool = False
     volume_correction: bool = False
+    volume_constraint: bool = False
     regularize: float = 0.0
 
 

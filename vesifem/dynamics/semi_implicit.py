@@ -32,7 +32,8 @@ class SaddleSystem:
         G: (3N, 3N) single-layer matrix, node-major (1/8πη included).
         K: (N, N) Laplace-Beltrami stiffness.
         mass: solver of the (N, N) velocity mass matrix M.
-        D: (n_t, 3N) surface divergence.
+        D: (n_c, 3N) constraints: the surface divergence (n_t rows), and the volume gradient
+            where the volume is constrained.
         L3: (3N, 3N) values matrix ⊗ I3.
         dt_kappa: dt κ (simulation time × bending modulus).
     """
@@ -61,7 +62,7 @@ class SaddleSystem:
         return -self.mass.solve((self.D.T @ gamma).reshape(self.n, 3))
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(v (N, 3), γ (n_t,)) from a solution vector (3N + n_t,)."""
+        """(v (N, 3), multipliers (n_c,)) from a solution vector (3N + n_c,)."""
         return z[: 3 * self.n].reshape(self.n, 3), z[3 * self.n:]
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
