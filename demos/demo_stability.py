@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vesifem.dynamics.integrators import INTEGRATORS
+from vesifem.dynamics.integrators import INTEGRATORS, integrator
 from vesifem.dynamics.run import SimulationError, run
 from vesifem.dynamics.scene import Scene
 from vesifem.io.tables import read_csv, write_csv
@@ -40,13 +40,15 @@ from vesifem.io.tables import read_csv, write_csv
 
 
 def base_scene(level, ca, integrator, dt_sim, steps, operator="fem-p1-lumped", v=0.635,
-               h0=1.1) -> Scene:
+               h0=1.1, adaptive=False) -> Scene:
     scale = ca if ca > 0 else 1.0
+    extra = {"adaptive": True, "tol": 1e-3, "dt_max": 0.25} if adaptive else {}
     return Scene.from_dict({
         "shape": {"kind": "oblate", "reduced_volume": v, "level": level},
         "model": {"operator": operator, "wall": True, "height": h0, "ca": ca,
                   "area_relaxation": 10.0, "volume_correction": True},
-        "time": {"integrator": integrator, "dt": dt_sim * scale, "end": dt_sim * scale * steps},
+        "time": {"integrator": integrator, "dt": dt_sim * scale, "end": dt_sim * scale * steps,
+                 **extra},
         "output": {"every": dt_sim * scale, "checkpoint_every": dt_sim * scale * steps,
                    "plots": False, "vtu": False},
         "stop": {"area_tol": 0.05, "volume_tol": 0.05}}, name="stability")
@@ -110,19 +112,27 @@ def estimate(rows, level, ca, integrator):
     if not prev:
         return None
     dt = float(prev[0]["dt_max"])
-    return dt if integrator == "semi-implicit" else dt / 8.0
+    return dt if integrator_of(integrator).uses_saddle_lu else dt / 8.0
+
+
+def integrator_of(name):
+    return integrator(name)
 
 
 def extreme_cases(quick: bool):
     cases = [("Ca = 50", dict(ca=50.0)), ("v = 0.59", dict(v=0.59, ca=2.0)),
-             ("h0 = 1.02", dict(h0=1.02, ca=2.0))]
+             ("h0 = 1.02", dict(h0=1.02, ca=2.0)),
+             ("Ca = 50 adaptive", dict(ca=50.0, adaptive=True)),
+             ("h0 = 1.02 adaptive", dict(h0=1.02, ca=2.0, adaptive=True))]
     rows = []
     for name, kw in cases:
         ca = kw.get("ca", 2.0)
         dt = 0.02 / ca
         steps = 10 if quick else 60
-        s = base_scene(2 if quick else 3, ca, "semi-implicit", dt, steps,
-                       v=kw.get("v", 0.635), h0=kw.get("h0", 1.1))
+        adaptive = kw.get("adaptive", False)
+        s = base_scene(2 if quick else 3, ca, "semi-implicit-2" if adaptive else "semi-implicit",
+                       dt, steps, v=kw.get("v", 0.635), h0=kw.get("h0", 1.1),
+                       adaptive=adaptive)
         t0 = time.perf_counter()
         try:
             res = run(s, progress=False)
@@ -187,7 +197,7 @@ def main(levels=(2, 3), cas=(0.0, 0.5, 2.0, 10.0, 50.0), out=Path("demos/output/
     plt.close(fig)
     ext = []
     if extremes:
-        print("\nextreme cases (semi-implicit):")
+        print("\nextreme cases (semi-implicit; adaptive: semi-implicit-2, tol 1e-3):")
         ext = extreme_cases(quick)
         write_csv(out / "extreme_cases.csv", ext)
     # The demo's claims: where bending sets the step (Ca <= 2) the semi-implicit limit exceeds

@@ -292,16 +292,26 @@ def test_capillary_number_is_dimensionless():
     assert not np.allclose(ref, betas(ca=2.0), rtol=1e-3)
 
 
-def test_loop_with_a_wall_runs_and_is_divergence_free(tmp_path):
-    """The Loop operator above the wall (Blake kernel, 162 control points): a few semi-implicit
-    shear steps with the corrections on, then the velocity's surface divergence vanishes."""
-    s = small_scene(model={"operator": "loop", "wall": True, "height": 1.4, "ca": 1.0,
-                           "volume_correction": True, "area_correction": True,
-                           "regularize": 1.0},
-                    time={"dt": 0.02, "end": 0.08}, output={"every": 0.04})
+@pytest.mark.parametrize("operator,wall,time", [
+    ("loop", True, {"integrator": "semi-implicit", "dt": 0.02}),
+    ("loop", True, {"integrator": "semi-implicit-2", "dt": 0.02, "adaptive": True,
+                    "tol": 1e-3}),
+    ("fem-p2", False, {"integrator": "semi-implicit-2", "dt": 0.02, "adaptive": True,
+                       "tol": 1e-3}),
+])
+def test_operators_with_and_without_wall_run_and_are_divergence_free(tmp_path, operator,
+                                                                      wall, time):
+    """Loop above the wall (Blake kernel, 162 control points) and fem-p2 in free space, fixed
+    and adaptive steps with the corrections on: the run ends at its end time and the
+    velocity's surface divergence vanishes there."""
+    s = small_scene(model={"operator": operator, "wall": wall, "height": 1.4, "ca": 1.0,
+                           "volume_constraint": True, "area_relaxation": 10.0,
+                           "regularize": 1.0 if operator == "loop" else 0.0},
+                    time={"end": 0.08, **time}, output={"every": 0.04})
     res = run(s, out=tmp_path, progress=False)
-    assert res.summary["status"] == "completed" and res.state.step == 4
-    model = VesicleModel(res.operator, wall=True, shear_rate=1.0)
+    assert res.summary["status"] == "completed"
+    assert res.summary["t_final"] == pytest.approx(0.08)
+    model = VesicleModel(res.operator, wall=wall, shear_rate=1.0)
     vf = model.solve(res.state.points)
     D = vf.state.divergence
     scale = np.abs(D).sum(axis=1).max() * np.abs(vf.velocity).max()

@@ -58,10 +58,12 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int) -> int
 
 
 def lu_factorisations(scene: Scene) -> int:
-    """Saddle-system LU factorisations a scene's integrator keeps (0 for explicit schemes)."""
+    """Saddle-system LU factorisations a scene keeps (explicit schemes: 0, or 1 for the
+    semi-implicit initial relaxation)."""
     integ = integrator(scene.time.integrator)
+    relaxation = 1 if scene.shape.relax_time > 0 else 0  # RELAX_METHOD is semi-implicit
     if not integ.uses_saddle_lu:
-        return 0
+        return relaxation
     return 2 if (scene.time.adaptive or integ.order > 1) else 1
 
 
@@ -202,11 +204,18 @@ def check_placement(points: np.ndarray, scene: Scene) -> None:
 
 #: Area relaxation rate of the initial relaxation when the scene sets none (1/simulation time).
 RELAX_AREA_RELAXATION = 10.0
+#: The relaxation's integrator, the same for every scene: runs of one set-up with different
+#: integrators start from the same relaxed shape (comparable), and the initial layer of a
+#: spheroid far from equilibrium is stepped at ``relax_dt`` without an explicit step limit or
+#: the start-up of a multistep scheme (semi-implicit-2 at relax_dt 0.02 on 642 nodes: fine;
+#: euler: inverted triangles at its second step).
+RELAX_METHOD = "semi-implicit"
 
 
 def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
-    """The Ca = 0 free-space relaxation of ``[shape] relax_time`` (simulation time), with the
-    scene's integrator, regularisation and fault checks (not recorded).
+    """The Ca = 0 free-space relaxation of ``[shape] relax_time`` (simulation time), with
+    :data:`RELAX_METHOD` whatever the scene's integrator, the scene's regularisation and the
+    fault checks (not recorded).
 
     Whatever the scene's drift settings, the relaxation keeps the reduced volume: the total
     area and the volume are restored after every step (:func:`project_area_volume`) and the
@@ -226,8 +235,7 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
                       face_normals(P, np.asarray(op.mesh.corners)))
     ts = m.kappa / m.viscosity
     corrections = Corrections(m.regularize * ts, area0, volume0)
-    stepper = Stepper(model, scene.time.integrator, corrections, monitor, ts,
-                      scene.time.trap_tol, scene.time.trap_maxiter)
+    stepper = Stepper(model, RELAX_METHOD, corrections, monitor, ts)
     nsteps = max(1, round(sh.relax_time / sh.relax_dt))
     if abs(nsteps * sh.relax_dt - sh.relax_time) > 1e-9 * sh.relax_time:
         logger.warning("relax_time = %g is not a multiple of relax_dt = %g: %d steps of %g",
