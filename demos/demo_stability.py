@@ -105,18 +105,14 @@ def largest_stable_dt(level, ca, integrator, steps, iters, guess=None):
     return float(np.exp(lo)), why
 
 
-def estimate(rows, level, ca, integrator):
+def estimate(rows, level, ca, name):
     """Prior estimate from the row one level coarser (h³ law for explicit schemes), or None."""
     prev = [r for r in rows if (int(r["level"]), float(r["ca"]), r["integrator"])
-            == (level - 1, ca, integrator)]
+            == (level - 1, ca, name)]
     if not prev:
         return None
     dt = float(prev[0]["dt_max"])
-    return dt if integrator_of(integrator).uses_saddle_lu else dt / 8.0
-
-
-def integrator_of(name):
-    return integrator(name)
+    return dt if integrator(name).uses_saddle_lu else dt / 8.0
 
 
 def extreme_cases(quick: bool):

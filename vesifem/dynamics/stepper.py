@@ -140,11 +140,6 @@ class Attempt:
     outcome: str
 
 
-def _adaptive_methods(stepper: Stepper):
-    """(integrator, its options) of a stepper."""
-    return integrator(stepper.method), StepOptions(stepper.trap_tol, stepper.trap_maxiter)
-
-
 def advance_adaptive(stepper: Stepper, state: VesicleState, dt_try: float, t_stop: float,
                      control: StepControl) -> tuple[VesicleState, StepInfo, float, list[Attempt]]:
     """One accepted adaptive step of ``stepper`` (see the module docstring).
@@ -155,7 +150,8 @@ def advance_adaptive(stepper: Stepper, state: VesicleState, dt_try: float, t_sto
     Raises:
         SimulationError: a fault no smaller step cures, or "dt-min".
     """
-    integ, options = _adaptive_methods(stepper)
+    integ = integrator(stepper.method)
+    options = StepOptions(stepper.trap_tol, stepper.trap_maxiter)
     ts = stepper.time_scale
     attempts: list[Attempt] = []
     while True:
