@@ -32,42 +32,48 @@ from vesifem.loop.patches import eval_element
 
 @nb.njit(cache=True)
 def eval_lagrange(e, u, v, data, x_out, N_out):
+    # scalar shape-function derivatives, no temporary arrays: this runs once per quadrature
+    # point of every singular and adaptive rule, where an allocation costs more than the rest
     X = data[0]
     dofs = data[1]
     n = data[2][e]
     l0 = 1.0 - u - v
-    dNu = np.empty(6)
-    dNv = np.empty(6)
-    if n == 3:
-        N_out[0] = l0
-        N_out[1] = u
-        N_out[2] = v
-        dNu[0], dNu[1], dNu[2] = -1.0, 1.0, 0.0
-        dNv[0], dNv[1], dNv[2] = -1.0, 0.0, 1.0
-    else:
-        N_out[0] = l0 * (2 * l0 - 1)
-        N_out[1] = u * (2 * u - 1)
-        N_out[2] = v * (2 * v - 1)
-        N_out[3] = 4 * l0 * u
-        N_out[4] = 4 * u * v
-        N_out[5] = 4 * v * l0
-        dNu[0], dNu[1], dNu[2] = 1 - 4 * l0, 4 * u - 1, 0.0
-        dNu[3], dNu[4], dNu[5] = 4 * (l0 - u), 4 * v, -4 * v
-        dNv[0], dNv[1], dNv[2] = 1 - 4 * l0, 0.0, 4 * v - 1
-        dNv[3], dNv[4], dNv[5] = -4 * u, 4 * u, 4 * (l0 - v)
-    xu0 = xu1 = xu2 = xv0 = xv1 = xv2 = 0.0
+    acc = x_out  # x accumulates in x_out; the tangents in scalars below
     x_out[0] = x_out[1] = x_out[2] = 0.0
+    xu0 = xu1 = xu2 = xv0 = xv1 = xv2 = 0.0
     for a in range(n):
+        if n == 3:
+            if a == 0:
+                Na, du, dv = l0, -1.0, -1.0
+            elif a == 1:
+                Na, du, dv = u, 1.0, 0.0
+            else:
+                Na, du, dv = v, 0.0, 1.0
+        else:
+            if a == 0:
+                Na, du, dv = l0 * (2 * l0 - 1), 1 - 4 * l0, 1 - 4 * l0
+            elif a == 1:
+                Na, du, dv = u * (2 * u - 1), 4 * u - 1, 0.0
+            elif a == 2:
+                Na, du, dv = v * (2 * v - 1), 0.0, 4 * v - 1
+            elif a == 3:
+                Na, du, dv = 4 * l0 * u, 4 * (l0 - u), -4 * u
+            elif a == 4:
+                Na, du, dv = 4 * u * v, 4 * v, 4 * u
+            else:
+                Na, du, dv = 4 * v * l0, -4 * v, 4 * (l0 - v)
+        N_out[a] = Na
         p = dofs[e, a]
-        x_out[0] += N_out[a] * X[p, 0]
-        x_out[1] += N_out[a] * X[p, 1]
-        x_out[2] += N_out[a] * X[p, 2]
-        xu0 += dNu[a] * X[p, 0]
-        xu1 += dNu[a] * X[p, 1]
-        xu2 += dNu[a] * X[p, 2]
-        xv0 += dNv[a] * X[p, 0]
-        xv1 += dNv[a] * X[p, 1]
-        xv2 += dNv[a] * X[p, 2]
+        X0, X1, X2 = X[p, 0], X[p, 1], X[p, 2]
+        acc[0] += Na * X0
+        acc[1] += Na * X1
+        acc[2] += Na * X2
+        xu0 += du * X0
+        xu1 += du * X1
+        xu2 += du * X2
+        xv0 += dv * X0
+        xv1 += dv * X1
+        xv2 += dv * X2
     c0 = xu1 * xv2 - xu2 * xv1
     c1 = xu2 * xv0 - xu0 * xv2
     c2 = xu0 * xv1 - xu1 * xv0

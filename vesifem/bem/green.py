@@ -76,6 +76,21 @@ def blake(x, y, out):
         for j in range(3):
             out[i, j] = 0.0
     _stokeslet_add(x[0] - y[0], x[1] - y[1], x[2] - y[2], 1.0, out)
+    _blake_image_add(x, y, out)
+
+
+@nb.njit(cache=True)
+def blake_image(x, y, out):
+    """The image part of Blake's tensor (all but the direct Stokeslet S(x - y)): regular
+    for x = y above the wall."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 0.0
+    _blake_image_add(x, y, out)
+
+
+@nb.njit(cache=True, inline="always")
+def _blake_image_add(x, y, out):
     h = y[1]
     R0 = x[0] - y[0]
     R1 = x[1] + h

@@ -89,12 +89,100 @@ def tabulate(element, data, pts, wts):
     return pos, wj, N
 
 
+@nb.njit(cache=True, inline="always")
+def _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule, leaf_pts,
+                   leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b, stack, depth,
+                   counts_i):
+    """Add ∫_e G(x, y) N_a(y) dS(y) to ``loc`` (nmax, 3, 3) for a target x that is not on
+    element e, by the far, intermediate or adaptive rule (module docstring)."""
+    far_pos, far_wj, far_N = far_rule
+    mid_pos, mid_wj, mid_N = mid_rule
+    nl = leaf_pts.shape[0]
+    n = data[2][e]
+    r = oseen_distance(x, centre[e]) / diam[e]
+    if r >= far_ratio:
+        counts_i[0] += far_wj.shape[1]
+        for q in range(far_wj.shape[1]):
+            green_eval(green, x, far_pos[e, q], G)
+            _add(G, far_wj[e, q], far_N[e, q], n, loc)
+    elif r >= near_ratio:
+        counts_i[1] += mid_wj.shape[1]
+        for q in range(mid_wj.shape[1]):
+            green_eval(green, x, mid_pos[e, q], G)
+            _add(G, mid_wj[e, q], mid_N[e, q], n, loc)
+    else:
+        stack[0, 0, 0], stack[0, 0, 1] = 0.0, 0.0
+        stack[0, 1, 0], stack[0, 1, 1] = 1.0, 0.0
+        stack[0, 2, 0], stack[0, 2, 1] = 0.0, 1.0
+        depth[0] = 0
+        top = 1
+        while top > 0:
+            top -= 1
+            a0, a1 = stack[top, 0, 0], stack[top, 0, 1]
+            b0, b1 = stack[top, 1, 0], stack[top, 1, 1]
+            c0, c1 = stack[top, 2, 0], stack[top, 2, 1]
+            dep = depth[top]
+            area2 = abs((b0 - a0) * (c1 - a1) - (c0 - a0) * (b1 - a1))  # 2 × ref. area
+            size = diam[e] * np.sqrt(area2)
+            element_eval(element, e, (a0 + b0 + c0) / 3.0, (a1 + b1 + c1) / 3.0, data, y, b)
+            if dep < max_depth and oseen_distance(x, y) < near_ratio * size:
+                m0, m1 = 0.5 * (a0 + b0), 0.5 * (a1 + b1)  # mid (a, b)
+                n0, n1 = 0.5 * (b0 + c0), 0.5 * (b1 + c1)  # mid (b, c)
+                o0, o1 = 0.5 * (c0 + a0), 0.5 * (c1 + a1)  # mid (c, a)
+                for (p0, p1, q0, q1, t0, t1) in (
+                        (a0, a1, m0, m1, o0, o1), (m0, m1, b0, b1, n0, n1),
+                        (o0, o1, n0, n1, c0, c1), (m0, m1, n0, n1, o0, o1)):
+                    stack[top, 0, 0], stack[top, 0, 1] = p0, p1
+                    stack[top, 1, 0], stack[top, 1, 1] = q0, q1
+                    stack[top, 2, 0], stack[top, 2, 1] = t0, t1
+                    depth[top] = dep + 1
+                    top += 1
+            else:
+                counts_i[2] += nl
+                for q in range(nl):
+                    s_, t_ = leaf_pts[q, 0], leaf_pts[q, 1]
+                    u = a0 + s_ * (b0 - a0) + t_ * (c0 - a0)
+                    v = a1 + s_ * (b1 - a1) + t_ * (c1 - a1)
+                    J = element_eval(element, e, u, v, data, y, b)
+                    green_eval(green, x, y, G)
+                    _add(G, leaf_w[q] * area2 * J, b, n, loc)
+
+
+@nb.njit(cache=True, inline="always")
+def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, loc, G, y, b, counts_i):
+    """Add ∫_e G(x, y) N_a(y) dS(y) to ``loc`` for a target x on element e at reference point
+    (ut, vt): Duffy transformation of the one to three sub-triangles with x as a vertex."""
+    n = data[2][e]
+    ng = gl_x.shape[0]
+    for k in range(3):
+        # reference triangle edges (P_k, P_k+1)
+        if k == 0:
+            p0, p1, q0, q1 = 0.0, 0.0, 1.0, 0.0
+        elif k == 1:
+            p0, p1, q0, q1 = 1.0, 0.0, 0.0, 1.0
+        else:
+            p0, p1, q0, q1 = 0.0, 1.0, 0.0, 0.0
+        det = abs((p0 - ut) * (q1 - p1) - (p1 - vt) * (q0 - p0))
+        if det < 1e-14:
+            continue  # the target lies on this edge: no sub-triangle
+        counts_i[3] += ng * ng
+        for ia in range(ng):
+            sa = gl_x[ia]
+            for ib in range(ng):
+                tb = gl_x[ib]
+                u = ut + sa * ((p0 - ut) + tb * (q0 - p0))
+                v = vt + sa * ((p1 - vt) + tb * (q1 - p1))
+                J = element_eval(element, e, u, v, data, y, b)
+                green_eval(green, x, y, G)
+                _add(G, gl_w[ia] * gl_w[ib] * sa * det * J, b, n, loc)
+
+
 @nb.njit(cache=True, parallel=True)
 def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing_uv,
                         centre, diam, far_rule, mid_rule, leaf_pts, leaf_w, gl_x, gl_w,
                         far_ratio, near_ratio, max_depth, matrix_mode, density, scale, out,
                         counts):
-    """Accumulate ``scale`` times the single layer ∫G N dS into ``out``.
+    """Accumulate ``scale`` times the single layer ∫G N dS over all elements into ``out``.
 
     Args:
         green: kernel id (:mod:`vesifem.bem.green`).
@@ -115,10 +203,6 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
     ndofs = data[2]
     E, nmax = dofs.shape
     M = targets.shape[0]
-    far_pos, far_wj, far_N = far_rule
-    mid_pos, mid_wj, mid_N = mid_rule
-    nl = leaf_pts.shape[0]
-    ng = gl_x.shape[0]
     for i in nb.prange(M):
         x = targets[i]
         G = np.empty((3, 3))
@@ -134,83 +218,54 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         for e in range(E):
             if skip[e]:
                 continue
-            n = ndofs[e]
-            de = dofs[e]
-            r = oseen_distance(x, centre[e]) / diam[e]
-            if r >= far_ratio:
-                counts[i, 0] += far_wj.shape[1]
-                for q in range(far_wj.shape[1]):
-                    green_eval(green, x, far_pos[e, q], G)
-                    _add(G, far_wj[e, q], far_N[e, q], n, loc)
-            elif r >= near_ratio:
-                counts[i, 1] += mid_wj.shape[1]
-                for q in range(mid_wj.shape[1]):
-                    green_eval(green, x, mid_pos[e, q], G)
-                    _add(G, mid_wj[e, q], mid_N[e, q], n, loc)
-            else:
-                top = 0
-                stack[0, 0, 0], stack[0, 0, 1] = 0.0, 0.0
-                stack[0, 1, 0], stack[0, 1, 1] = 1.0, 0.0
-                stack[0, 2, 0], stack[0, 2, 1] = 0.0, 1.0
-                depth[0] = 0
-                top = 1
-                while top > 0:
-                    top -= 1
-                    a0, a1 = stack[top, 0, 0], stack[top, 0, 1]
-                    b0, b1 = stack[top, 1, 0], stack[top, 1, 1]
-                    c0, c1 = stack[top, 2, 0], stack[top, 2, 1]
-                    dep = depth[top]
-                    area2 = abs((b0 - a0) * (c1 - a1) - (c0 - a0) * (b1 - a1))  # 2 × ref. area
-                    size = diam[e] * np.sqrt(area2)
-                    element_eval(element, e, (a0 + b0 + c0) / 3.0, (a1 + b1 + c1) / 3.0,
-                                 data, y, b)
-                    if dep < max_depth and oseen_distance(x, y) < near_ratio * size:
-                        m0, m1 = 0.5 * (a0 + b0), 0.5 * (a1 + b1)  # mid (a, b)
-                        n0, n1 = 0.5 * (b0 + c0), 0.5 * (b1 + c1)  # mid (b, c)
-                        o0, o1 = 0.5 * (c0 + a0), 0.5 * (c1 + a1)  # mid (c, a)
-                        for (p0, p1, q0, q1, t0, t1) in (
-                            (a0, a1, m0, m1, o0, o1), (m0, m1, b0, b1, n0, n1),
-                            (o0, o1, n0, n1, c0, c1), (m0, m1, n0, n1, o0, o1)):
-                            stack[top, 0, 0], stack[top, 0, 1] = p0, p1
-                            stack[top, 1, 0], stack[top, 1, 1] = q0, q1
-                            stack[top, 2, 0], stack[top, 2, 1] = t0, t1
-                            depth[top] = dep + 1
-                            top += 1
-                    else:
-                        counts[i, 2] += nl
-                        for q in range(nl):
-                            s_, t_ = leaf_pts[q, 0], leaf_pts[q, 1]
-                            u = a0 + s_ * (b0 - a0) + t_ * (c0 - a0)
-                            v = a1 + s_ * (b1 - a1) + t_ * (c1 - a1)
-                            J = element_eval(element, e, u, v, data, y, b)
-                            green_eval(green, x, y, G)
-                            _add(G, leaf_w[q] * area2 * J, b, n, loc)
-            _flush(i, loc, de, n, matrix_mode, density, scale, out)
-        # singular elements: Duffy transformation around the target's reference point
+            _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
+                           leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b,
+                           stack, depth, counts[i])
+            _flush(i, loc, dofs[e], ndofs[e], matrix_mode, density, scale, out)
         for s in range(sing_ptr[i], sing_ptr[i + 1]):
             e = sing_elem[s]
-            n = ndofs[e]
-            de = dofs[e]
-            ut, vt = sing_uv[s, 0], sing_uv[s, 1]
-            for k in range(3):
-                # reference triangle edges (P_k, P_k+1)
-                if k == 0:
-                    p0, p1, q0, q1 = 0.0, 0.0, 1.0, 0.0
-                elif k == 1:
-                    p0, p1, q0, q1 = 1.0, 0.0, 0.0, 1.0
-                else:
-                    p0, p1, q0, q1 = 0.0, 1.0, 0.0, 0.0
-                det = abs((p0 - ut) * (q1 - p1) - (p1 - vt) * (q0 - p0))
-                if det < 1e-14:
-                    continue  # the target lies on this edge: no sub-triangle
-                counts[i, 3] += ng * ng
-                for ia in range(ng):
-                    sa = gl_x[ia]
-                    for ib in range(ng):
-                        tb = gl_x[ib]
-                        u = ut + sa * ((p0 - ut) + tb * (q0 - p0))
-                        v = vt + sa * ((p1 - vt) + tb * (q1 - p1))
-                        J = element_eval(element, e, u, v, data, y, b)
-                        green_eval(green, x, y, G)
-                        _add(G, gl_w[ia] * gl_w[ib] * sa * det * J, b, n, loc)
-            _flush(i, loc, de, n, matrix_mode, density, scale, out)
+            _singular_block(green, element, data, x, e, sing_uv[s, 0], sing_uv[s, 1], gl_x,
+                            gl_w, loc, G, y, b, counts[i])
+            _flush(i, loc, dofs[e], ndofs[e], matrix_mode, density, scale, out)
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_ptr,
+                       sing_elem, sing_uv, centre, diam, far_rule, mid_rule, leaf_pts, leaf_w,
+                       gl_x, gl_w, far_ratio, near_ratio, max_depth, scale, out, counts):
+    """The element blocks ``scale`` ∫_e G(x_i, y) N_a(y) dS(y) of listed (target, element)
+    pairs, by the same rules as :func:`single_layer_kernel`.
+
+    Args:
+        pair_ptr, pair_elem: CSR list of the elements e paired with each target i.
+        out: (P, nmax, 3, 3) the blocks, one per pair (overwritten).
+        (the rest as in :func:`single_layer_kernel`)
+    """
+    nmax = data[1].shape[1]
+    M = targets.shape[0]
+    for i in nb.prange(M):
+        x = targets[i]
+        G = np.empty((3, 3))
+        y = np.empty(3)
+        b = np.zeros(nmax)
+        stack = np.empty((4 * max_depth + 8, 3, 2))
+        depth = np.empty(4 * max_depth + 8, dtype=np.int64)
+        loc = np.zeros((nmax, 3, 3))
+        for p in range(pair_ptr[i], pair_ptr[i + 1]):
+            e = pair_elem[p]
+            singular = -1
+            for s in range(sing_ptr[i], sing_ptr[i + 1]):
+                if sing_elem[s] == e:
+                    singular = s
+            if singular >= 0:
+                _singular_block(green, element, data, x, e, sing_uv[singular, 0],
+                                sing_uv[singular, 1], gl_x, gl_w, loc, G, y, b, counts[i])
+            else:
+                _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
+                               leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y,
+                               b, stack, depth, counts[i])
+            for a in range(nmax):
+                for k in range(3):
+                    for m in range(3):
+                        out[p, a, k, m] = scale * loc[a, k, m]
+                        loc[a, k, m] = 0.0

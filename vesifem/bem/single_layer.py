@@ -22,7 +22,7 @@ import numpy as np
 
 from vesifem.bem import green as greens
 from vesifem.bem.elements import LAGRANGE, LOOP, lagrange_data, loop_data
-from vesifem.bem.quadrature import single_layer_kernel, tabulate
+from vesifem.bem.quadrature import pair_blocks_kernel, single_layer_kernel, tabulate
 from vesifem.conventions import WALL_AXIS
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.geometry.reference import node_coordinates, triangle_quadrature
@@ -52,6 +52,20 @@ class BemOptions:
     leaf_degree: int = 5
     max_depth: int = 10
     n_duffy: int = 8
+    #: single-layer backend (:mod:`vesifem.bem.backends`): auto, dense, corrected or fmm
+    backend: str = "dense"
+    #: point-sum backends: elements within this many diameters of a target get the exact
+    #: integral (the near-field correction)
+    correction_ratio: float = 4.0
+    #: the sparse local part used by preconditioners: elements within this many diameters
+    preconditioner_ratio: float = 2.0
+    #: requested relative precision of the FMM
+    fmm_eps: float = 1e-7
+    #: largest dense point-sum kernel matrix the corrected backend stores (bytes)
+    kernel_bytes_max: int = 3 * 2**30
+    #: auto: dense quadrature up to this many dofs, FMM from ``auto_fmm_min`` on
+    auto_dense_max: int = 700
+    auto_fmm_min: int = 20000
 
 
 @dataclass
@@ -160,6 +174,32 @@ class SingleLayer:
     @property
     def shape(self) -> tuple[int, int]:
         return 3 * self.targets.shape[0], 3 * self.surface.n_dofs
+
+    @property
+    def scale(self) -> float:
+        """1/(8πη), the factor in front of the integral."""
+        return 1.0 / (8.0 * np.pi * self.viscosity)
+
+    def element_weights(self) -> np.ndarray:
+        """(E, nmax) W_ea = ∫_e N_a dS, by the intermediate (``mid_degree``) rule."""
+        _, wj, N = self.mid_rule
+        return np.einsum("eq,eqa->ea", wj, N)
+
+    def pair_blocks(self, pair_ptr: np.ndarray, pair_elem: np.ndarray) -> np.ndarray:
+        """(P, nmax, 3, 3) the blocks (1/8πη) ∫_e G(x_i, y) N_a(y) dS(y) of the listed
+        (target, element) pairs (CSR by target: ``pair_ptr`` (M + 1,), ``pair_elem`` (P,)),
+        by the same rules as the full assembly."""
+        o, s = self.options, self.surface
+        out = np.empty((pair_elem.size, self.data[1].shape[1], 3, 3))
+        counts = np.zeros((self.targets.shape[0], 4), dtype=np.int64)
+        pair_blocks_kernel(self.green, s.element, self.data, self.targets,
+                           np.ascontiguousarray(pair_ptr, dtype=np.int64),
+                           np.ascontiguousarray(pair_elem, dtype=np.int64), s.sing_ptr,
+                           s.sing_elem, s.sing_uv, self.centre, self.diam, self.far_rule,
+                           self.mid_rule, self.leaf_pts, self.leaf_w, self.gl_x, self.gl_w,
+                           o.far_ratio, o.near_ratio, o.max_depth, self.scale, out, counts)
+        self.kernel_evaluations = counts.sum(axis=0)
+        return out
 
     @property
     def matrix_bytes(self) -> int:

@@ -34,9 +34,15 @@ import scipy.sparse.linalg as sla
 
 from vesifem import linalg
 from vesifem.bem import BemOptions
+from vesifem.bem.backends import SingleLayerOperator, make_single_layer
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
 from vesifem.dynamics.regularize import area_volume_gradients, flat_triangles
-from vesifem.dynamics.semi_implicit import LaggedFactorisation, SaddleSystem
+from vesifem.dynamics.semi_implicit import (
+    LaggedFactorisation,
+    SaddleSystem,
+    dense_lu,
+    near_field_lu,
+)
 from vesifem.geometry import area_volume
 from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 
@@ -92,13 +98,18 @@ class VesicleModel:
             (a force density -p M⁻¹∂V/∂X) makes dV/dt = ∂V/∂X · v = α (V0 - V) exactly, at
             the same time level as the inextensibility (the collocated single layer alone
             lets the volume drift at a rate set by the mesh, 3 % per unit time at 162 nodes).
-        bem_options: quadrature options of the single layer.
+        bem_options: quadrature options and backend of the single layer
+            (:mod:`vesifem.bem.backends`).
+        dense_lu_max: the semi-implicit saddle system is preconditioned by the lagged dense
+            LU up to this many nodes (where the backend stores its matrix), by the sparse
+            near-field LU beyond (:mod:`vesifem.dynamics.semi_implicit`); the explicit
+            schemes' tension solve gets the near-field preconditioner beyond it too.
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
                  viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
-                 volume_constraint: bool = False):
+                 volume_constraint: bool = False, dense_lu_max: int = 1000):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
@@ -115,7 +126,13 @@ class VesicleModel:
         self.reference_area: float | None = None
         self.volume_constraint = bool(volume_constraint)
         self.reference_volume: float | None = None
-        self.preconditioner = LaggedFactorisation()
+        self.dense_lu_max = int(dense_lu_max)
+        if self.bem.n_dofs <= self.dense_lu_max:
+            self.preconditioner = LaggedFactorisation(factorise=dense_lu)
+        else:  # a sparse LU is cheap: refactorise every step once GMRES needs > 30
+            self.preconditioner = LaggedFactorisation(refactor_every=10,
+                                                      refactor_iterations=30,
+                                                      factorise=near_field_lu)
 
     # -- pieces --------------------------------------------------------------------------------
     def collocation_points(self, X: np.ndarray) -> np.ndarray:
@@ -128,12 +145,15 @@ class VesicleModel:
             u[:, FLOW_AXIS] = self.shear_rate * xc[:, WALL_AXIS]
         return u
 
-    def single_layer_matrix(self, X: np.ndarray) -> np.ndarray:
-        S = self.bem.single_layer(X, wall=self.wall, viscosity=self.viscosity,
-                                  options=self.bem_options)
-        if self._buffer is None or self._buffer.shape != S.shape:
-            self._buffer = np.zeros(S.shape)
-        return S.matrix(out=self._buffer)
+    def single_layer(self, X: np.ndarray) -> SingleLayerOperator:
+        """The single layer at points X (N, 3), with the scene's backend; a dense matrix is
+        assembled into the buffer of the previous step (no fresh page faults)."""
+        S = make_single_layer(self.bem, X, self.wall, self.viscosity, self.bem_options,
+                              self._buffer)
+        dense = S.dense()
+        if dense is not None:
+            self._buffer = dense
+        return S
 
     def nodal_areas(self, X: np.ndarray) -> np.ndarray:
         return np.asarray(self.op.tension_mass(X).sum(axis=1)).ravel()
@@ -187,7 +207,7 @@ class VesicleModel:
         if state is None:
             state = self.op.evaluate(X)
         t1 = time.perf_counter()
-        G = self.single_layer_matrix(X)
+        G = self.single_layer(X)
         t2 = time.perf_counter()
         n = self.op.n_nodes
         D, target = self.constraints(X, state)
@@ -206,7 +226,9 @@ class VesicleModel:
         x0 = np.zeros(nc)
         if gamma0 is not None and np.size(gamma0) == nt:
             x0[:nt] = gamma0
-        r = linalg.gmres(Top, b, self.gmres_rtol, x0=x0, restart=60, maxiter=self.gmres_maxiter)
+        P = self._tension_preconditioner(G, D, mass) if n > self.dense_lu_max else None
+        r = linalg.gmres(Top, b, self.gmres_rtol, x0=x0, M=P, restart=60,
+                         maxiter=self.gmres_maxiter)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the tension solve (GMRES) did not converge: relative residual "
                               f"{r.residual:.2e} after {r.iterations} iterations (tolerance "
@@ -220,6 +242,20 @@ class VesicleModel:
                              r.residual, {"bending": t1 - t0, "bem": t2 - t1,
                                           "tension": t3 - t2},
                              float(lam[nt]) if nc > nt else 0.0)
+
+    def _tension_preconditioner(self, G: SingleLayerOperator, D: sp.csr_matrix,
+                                mass: MassSolver) -> sla.LinearOperator:
+        """(D L⁻¹ G_n M⁻¹Dᵀ)⁻¹ by the sparse near-field LU with dt κ = 0 (the tension
+        operator's local part; see :mod:`vesifem.dynamics.semi_implicit`)."""
+        system = SaddleSystem(G, sp.csr_matrix(mass.M.shape), mass, D, self.values3, 0.0)
+        solve = near_field_lu(system)
+        n3, nc = 3 * system.n, D.shape[0]
+
+        def apply(b: np.ndarray) -> np.ndarray:
+            # the saddle solve with right-hand side (0, b) gives γ = -(D L⁻¹ G_n M⁻¹Dᵀ)⁻¹ b
+            return -solve(np.concatenate([np.zeros(n3), b]))[n3:]
+
+        return sla.LinearOperator((nc, nc), matvec=apply, dtype=np.float64)
 
     # -- semi-implicit step ----------------------------------------------------------------
     def invalidate_preconditioner(self) -> None:
@@ -240,8 +276,9 @@ class VesicleModel:
         modes, which then blow up). The semi-implicit Euler step is w = 1, d = 0; the SBDF2
         step evaluates at the extrapolated geometry with its own w and d. The saddle system is
         solved by GMRES (matrix-free: one dense G product and a few sparse solves per
-        iteration) preconditioned with the dense LU of the same system at an earlier step
-        (:class:`~vesifem.dynamics.semi_implicit.LaggedFactorisation`). The returned
+        iteration) preconditioned with a factorisation of the same system at an earlier step
+        (:class:`~vesifem.dynamics.semi_implicit.LaggedFactorisation`: dense LU, or the
+        sparse near-field LU beyond ``dense_lu_max`` nodes). The returned
         ``velocity`` is v, ``bending_force`` f^κ(X) and ``collocation_velocity``
         v∞ + G(f^κ(X) - κB(d + w dt v) + f^γ).
 
@@ -261,7 +298,7 @@ class VesicleModel:
         K = self.op.stiffness(X).tocsr()
         mass = MassSolver(state.mass, method="direct")
         t1 = time.perf_counter()
-        G = self.single_layer_matrix(X)
+        G = self.single_layer(X)
         t2 = time.perf_counter()
         kappa = self.op.kappa
         C, target = self.constraints(X, state)

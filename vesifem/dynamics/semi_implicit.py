@@ -7,13 +7,26 @@ matrix of the current surface), the velocity v (N, 3) and the tension γ (n_t,) 
     (L + dt κ G B) v + G M⁻¹Dᵀ γ = v∞ + G f^κ,    D v = r,
 
 L the values matrix of the operator (identity for finite elements, the Loop limit matrix), G the
-dense single layer, D the surface divergence and r the area-relaxation target.
-:class:`SaddleSystem` is that system at one geometry (a matvec and, for the preconditioner, its
-dense matrix); :class:`LaggedFactorisation` keeps the LU of the system at an earlier step.
+single layer (:mod:`vesifem.bem.backends`), D the surface divergence and r the area-relaxation
+target. :class:`SaddleSystem` is that system at one geometry (a matvec and, for the
+preconditioner, its dense matrix); :class:`LaggedFactorisation` keeps a factorisation of the
+system at an earlier step, made by one of two factorisers:
+
+* :func:`dense_lu` - the LU of the dense (3N + n_t)² system (O(N³): for small meshes);
+* :func:`near_field_lu` - the sparse LU of the same system with G replaced by its sparse local
+  part G_n (``SingleLayerOperator.near_matrix``), written with auxiliary unknowns so that it
+  stays sparse, s = dt κ B v + M⁻¹Dᵀγ and w = M⁻¹K v:
+
+      L v + G_n s = r_1,   M s - dt κ K w - Dᵀγ = 0,   M w - K v = 0,   D v = r_2.
+
+  The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
+  absorbs the smooth remainder in a number of iterations that grows slowly with N
+  (tests/test_solvers.py asserts the bound from 162 to 10242 nodes).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +34,7 @@ import scipy.linalg as dense_la
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from vesifem.bem.backends import SingleLayerOperator
 from vesifem.operators import MassSolver
 
 
@@ -29,7 +43,8 @@ class SaddleSystem:
     """The semi-implicit saddle system at one geometry (see the module docstring).
 
     Attributes:
-        G: (3N, 3N) single-layer matrix, node-major (1/8πη included).
+        G: the single layer (:class:`vesifem.bem.backends.SingleLayerOperator`), node-major
+            (1/8πη included).
         K: (N, N) Laplace-Beltrami stiffness.
         mass: solver of the (N, N) velocity mass matrix M.
         D: (n_c, 3N) constraints: the surface divergence (n_t rows), and the volume gradient
@@ -38,7 +53,7 @@ class SaddleSystem:
         dt_kappa: dt κ (simulation time × bending modulus).
     """
 
-    G: np.ndarray
+    G: SingleLayerOperator
     K: sp.csr_matrix
     mass: MassSolver
     D: sp.csr_matrix
@@ -76,33 +91,79 @@ class SaddleSystem:
 
     def dense(self) -> np.ndarray:
         """The system matrix (3N + n_t)², assembled densely (O(N³): a few seconds at 642
-        nodes, ≈ 20 s at 2562)."""
+        nodes, ≈ 20 s at 2562); needs a single-layer backend that stores its matrix."""
+        G = self.G.dense()
+        if G is None:
+            raise ValueError("the dense saddle matrix needs a stored single-layer matrix")
         n, nt = self.n, self.D.shape[0]
         Y = self.mass.solve(self.K.toarray())  # M⁻¹K, dense (N, N)
         Bs = Y @ Y
         A = np.empty((3 * n, 3 * n))
         for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
             # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
-            A[:, comp::3] = self.dt_kappa * (np.ascontiguousarray(self.G[:, comp::3]) @ Bs)
+            A[:, comp::3] = self.dt_kappa * (np.ascontiguousarray(G[:, comp::3]) @ Bs)
         A += self.L3.toarray()
         DT = self.D.T.tocsr()
         MinvDT = np.empty((3 * n, nt))
         for k in range(3):
             MinvDT[k::3] = self.mass.solve(DT[k::3].toarray())
-        return np.block([[A, self.G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
+        return np.block([[A, G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
+
+    def near_field(self) -> sp.csc_matrix:
+        """The sparse extended system of :func:`near_field_lu` (9N + n_c)², unknowns
+        (v, s, w, γ)."""
+        n3 = 3 * self.n
+        I3 = sp.eye(3, format="csr")
+        M3 = sp.kron(self.mass.M, I3, format="csr")
+        K3 = sp.kron(self.K, I3, format="csr")
+        Gn = self.G.near_matrix()
+        DT = self.D.T.tocsr()
+        nc = self.D.shape[0]
+        Z = None
+        A = sp.bmat([[self.L3, Gn, Z, sp.csr_matrix((n3, nc))],
+                     [Z, M3, -self.dt_kappa * K3, -DT],
+                     [-K3, Z, M3, Z],
+                     [self.D, Z, Z, sp.csr_matrix((nc, nc))]], format="csc")
+        return A
+
+
+def dense_lu(system: SaddleSystem):
+    """Factoriser: the dense LU of the saddle system; returns its solve r -> z (the sparse
+    near-field LU where the single-layer backend stores no matrix)."""
+    if system.G.dense() is None:
+        return near_field_lu(system)
+    lu = dense_la.lu_factor(system.dense(), check_finite=True)
+    return lambda r: dense_la.lu_solve(lu, r)
+
+
+def near_field_lu(system: SaddleSystem):
+    """Factoriser: the sparse LU (SuperLU) of the near-field system (module docstring);
+    returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side
+    (r_1, 0, 0, r_2)."""
+    n3, nc = 3 * system.n, system.D.shape[0]
+    lu = sla.splu(system.near_field(), permc_spec="COLAMD")
+
+    def solve(r: np.ndarray) -> np.ndarray:
+        rhs = np.zeros(3 * n3 + nc)
+        rhs[:n3] = r[:n3]
+        rhs[3 * n3:] = r[n3:]
+        z = lu.solve(rhs)
+        return np.concatenate([z[:n3], z[3 * n3:]])
+
+    return solve
 
 
 @dataclass
 class _Factorisation:
-    lu: tuple
+    solve: Callable[[np.ndarray], np.ndarray]
     dt: float
     n: int
     age: int = 0
 
 
 class LaggedFactorisation:
-    """Dense LU factorisations of the saddle system at earlier steps, used as GMRES
-    preconditioners.
+    """Factorisations of the saddle system at earlier steps, used as GMRES preconditioners
+    (``factorise``: :func:`dense_lu` or :func:`near_field_lu`).
 
     One factorisation serves every step size within a factor ``dt_ratio`` of its own (GMRES
     absorbs the difference in a few iterations), so that the two step sizes of
@@ -118,10 +179,13 @@ class LaggedFactorisation:
         refactor_iterations: GMRES iterations beyond which it is rebuilt.
         dt_ratio: largest ratio of step sizes one factorisation serves.
         keep: factorisations kept at most.
+        factorise: SaddleSystem -> solve function of the preconditioner.
     """
 
     def __init__(self, refactor_every: int = 20, refactor_iterations: int = 8,
-                 dt_ratio: float = 1.5, keep: int = 2):
+                 dt_ratio: float = 1.5, keep: int = 2,
+                 factorise: Callable[[SaddleSystem], Callable] = dense_lu):
+        self.factorise = factorise
         self.refactor_every = int(refactor_every)
         self.refactor_iterations = int(refactor_iterations)
         self.dt_ratio = float(dt_ratio)
@@ -152,14 +216,11 @@ class LaggedFactorisation:
             self._entries = [e for e in self._entries
                              if not (e.n == system.n and max(dt / e.dt, e.dt / dt)
                                      <= self.dt_ratio * (1 + 1e-12))]
-            entry = _Factorisation(dense_la.lu_factor(system.dense(), check_finite=True), dt,
-                                   system.n)
+            entry = _Factorisation(self.factorise(system), dt, system.n)
             self._entries = (self._entries + [entry])[-self.keep:]
             self.factorisations += 1
         self._current = entry
-        lu = entry.lu
-        P = sla.LinearOperator((system.size,) * 2, dtype=np.float64,
-                               matvec=lambda r: dense_la.lu_solve(lu, r))
+        P = sla.LinearOperator((system.size,) * 2, dtype=np.float64, matvec=entry.solve)
         return P, fresh
 
     def discard_current(self) -> None:

@@ -1,0 +1,159 @@
+"""Point sums of the Green's function over the surface's density points (numba kernels).
+
+The far field of the single layer is approximated by a sum of point forces: source j sits at
+y_j (the node, or the limit point of a Loop control vertex) and carries the weight
+w_j = ∫_S N_j dS of its density basis function, so that
+
+    u(x_i) ≈ scale Σ_{j ≠ self(i)} G(x_i, y_j) w_j f_j.
+
+The self term (source at the target) is left out: the near-field correction of
+:mod:`vesifem.bem.backends` replaces it, with the rest of the near field, by the exact element
+integrals. Kernels take plain arrays; ``green`` is a kernel id of :mod:`vesifem.bem.green`.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from vesifem.bem.green import blake_image, green_eval
+
+
+@nb.njit(cache=True, parallel=True)
+def kernel_matrix(green, targets, sources, weights, skip_self, scale, out):
+    """Fill ``out`` (3M, 3N) with scale G(x_i, y_j) w_j, node-major (zero blocks where
+    ``skip_self`` and j == i).
+
+    Args:
+        green: kernel id.
+        targets: (M, 3) x_i.
+        sources: (N, 3) y_j.
+        weights: (N,) w_j.
+        skip_self: leave out j == i (targets are the sources' own points).
+        scale: 1/(8πη).
+        out: (3M, 3N) float64, overwritten.
+    """
+    M = targets.shape[0]
+    N = sources.shape[0]
+    for i in nb.prange(M):
+        G = np.empty((3, 3))
+        x = targets[i]
+        row = out[3 * i: 3 * i + 3]
+        for j in range(N):
+            if skip_self and j == i:
+                for k in range(3):
+                    row[k, 3 * j] = 0.0
+                    row[k, 3 * j + 1] = 0.0
+                    row[k, 3 * j + 2] = 0.0
+                continue
+            green_eval(green, x, sources[j], G)
+            c = scale * weights[j]
+            for k in range(3):
+                row[k, 3 * j] = c * G[k, 0]
+                row[k, 3 * j + 1] = c * G[k, 1]
+                row[k, 3 * j + 2] = c * G[k, 2]
+
+
+@nb.njit(cache=True, parallel=True)
+def kernel_apply(green, targets, sources, weights, density, skip_self, scale, out):
+    """``out`` (M, 3) = scale Σ_j G(x_i, y_j) w_j f_j (matrix-free; arguments as in
+    :func:`kernel_matrix`, ``density`` (N, 3) the f_j)."""
+    M = targets.shape[0]
+    N = sources.shape[0]
+    for i in nb.prange(M):
+        G = np.empty((3, 3))
+        x = targets[i]
+        u0 = u1 = u2 = 0.0
+        for j in range(N):
+            if skip_self and j == i:
+                continue
+            green_eval(green, x, sources[j], G)
+            c = weights[j]
+            f0, f1, f2 = c * density[j, 0], c * density[j, 1], c * density[j, 2]
+            u0 += G[0, 0] * f0 + G[0, 1] * f1 + G[0, 2] * f2
+            u1 += G[1, 0] * f0 + G[1, 1] * f1 + G[1, 2] * f2
+            u2 += G[2, 0] * f0 + G[2, 1] * f1 + G[2, 2] * f2
+        out[i, 0] = scale * u0
+        out[i, 1] = scale * u1
+        out[i, 2] = scale * u2
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_point_blocks(green, targets, sources, pair_ptr, pair_elem, dofs, ndofs, elem_weights,
+                      skip_self, scale, out):
+    """The point-sum share of listed (target, element) pairs: block a of pair p = (i, e) is
+    scale G(x_i, y_d) W_ea, d = dofs[e, a], W_ea = ∫_e N_a dS (zero where ``skip_self`` and
+    d == i).
+
+    Args:
+        pair_ptr, pair_elem: CSR list of the elements paired with each target.
+        dofs, ndofs: (E, nmax) dofs of each element and (E,) their number.
+        elem_weights: (E, nmax) W.
+        out: (P, nmax, 3, 3), overwritten.
+    """
+    M = targets.shape[0]
+    for i in nb.prange(M):
+        G = np.empty((3, 3))
+        x = targets[i]
+        for p in range(pair_ptr[i], pair_ptr[i + 1]):
+            e = pair_elem[p]
+            for a in range(out.shape[1]):
+                d = dofs[e, a]
+                if a >= ndofs[e] or (skip_self and d == i):
+                    for k in range(3):
+                        for m in range(3):
+                            out[p, a, k, m] = 0.0
+                    continue
+                green_eval(green, x, sources[d], G)
+                c = scale * elem_weights[e, a]
+                for k in range(3):
+                    for m in range(3):
+                        out[p, a, k, m] = c * G[k, m]
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_apply(pair_ptr, pair_elem, dofs, ndofs, blocks, density, out):
+    """``out`` (M, 3) += Σ_pairs of target i Σ_a blocks[p, a] f_{dofs[e, a]}: a sparse
+    operator stored as per-pair element blocks (P, nmax, 3, 3), applied matrix-free."""
+    M = out.shape[0]
+    for i in nb.prange(M):
+        u0 = u1 = u2 = 0.0
+        for p in range(pair_ptr[i], pair_ptr[i + 1]):
+            e = pair_elem[p]
+            for a in range(ndofs[e]):
+                d = dofs[e, a]
+                f0, f1, f2 = density[d, 0], density[d, 1], density[d, 2]
+                u0 += blocks[p, a, 0, 0] * f0 + blocks[p, a, 0, 1] * f1 + blocks[p, a, 0, 2] * f2
+                u1 += blocks[p, a, 1, 0] * f0 + blocks[p, a, 1, 1] * f1 + blocks[p, a, 1, 2] * f2
+                u2 += blocks[p, a, 2, 0] * f0 + blocks[p, a, 2, 1] * f1 + blocks[p, a, 2, 2] * f2
+        out[i, 0] += u0
+        out[i, 1] += u1
+        out[i, 2] += u2
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_add_dense(pair_ptr, pair_elem, dofs, ndofs, blocks, out):
+    """``out`` (3M, 3N) += the per-pair element blocks (P, nmax, 3, 3), node-major."""
+    M = pair_ptr.size - 1
+    for i in nb.prange(M):
+        for p in range(pair_ptr[i], pair_ptr[i + 1]):
+            e = pair_elem[p]
+            for a in range(ndofs[e]):
+                c = 3 * dofs[e, a]
+                for k in range(3):
+                    for m in range(3):
+                        out[3 * i + k, c + m] += blocks[p, a, k, m]
+
+
+@nb.njit(cache=True, parallel=True)
+def self_image_apply(targets, weights, density, scale, out):
+    """``out`` (M, 3) -= scale G_image(x_i, x_i) w_i f_i: removes the self term's wall image
+    from a point sum that included it (the FMM's), so that it equals :func:`kernel_apply`
+    with ``skip_self``."""
+    for i in nb.prange(targets.shape[0]):
+        G = np.empty((3, 3))
+        blake_image(targets[i], targets[i], G)
+        c = scale * weights[i]
+        for k in range(3):
+            out[i, k] -= c * (G[k, 0] * density[i, 0] + G[k, 1] * density[i, 1]
+                              + G[k, 2] * density[i, 2])
