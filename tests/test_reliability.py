@@ -101,7 +101,7 @@ def test_scene_validation_covers_every_float():
     import dataclasses
 
     base = Scene()
-    for sec in ("shape", "model", "time", "output", "stop"):
+    for sec in ("shape", "model", "time", "output", "stop", "bem"):
         for f in dataclasses.fields(getattr(base, sec)):
             if isinstance(getattr(getattr(base, sec), f.name), float):
                 with pytest.raises(SceneError, match=f"{f.name} must be a finite number"):
@@ -113,10 +113,11 @@ def test_smoothing_fraction_beyond_one_half_is_refused():
         Scene.from_dict({"model": {"regularize": 20.0}, "time": {"dt": 0.05}})
 
 
-def test_level_6_is_refused_with_a_memory_estimate(tmp_path):
+def test_level_6_dense_is_refused_with_a_memory_estimate(tmp_path):
     """40962 nodes: the dense single layer alone is 72 N² bytes = 113 GiB."""
     s = write_scene(tmp_path / "s.toml")
-    s.write_text(s.read_text().replace("level = 2", "level = 6"))
+    s.write_text(s.read_text().replace("level = 2", "level = 6")
+                 + '\n[bem]\nbackend = "dense"\n')
     t0 = time.perf_counter()
     r = cli("run", s, "--out", tmp_path / "o", "--quiet")
     line = one_line(r)
@@ -133,6 +134,9 @@ def test_memory_estimate_counts_the_dense_matrices():
     assert explicit - 500 * 2**20 == 72 * n * n  # the (3N)² float64 single layer
     assert semi - explicit == 112 * n * n + 16 * (4 * n) ** 2  # + the saddle matrix and its LU
     assert memory_estimate(n, n, 2) - semi == 8 * (4 * n) ** 2
+    # without a stored matrix: the sparse correction and sparse LU, linear in N
+    sparse = memory_estimate(4 * n, 4 * n, 2, dense_matrix=False, dense_lu=False)
+    assert sparse - 500 * 2**20 == 4 * n * (35_000 + 2 * 60_000)
 
 
 def test_vesicle_through_the_wall_is_refused(tmp_path):

@@ -58,7 +58,7 @@ class BemOptions:
     #: integral (the near-field correction)
     correction_ratio: float = 4.0
     #: the sparse local part used by preconditioners: elements within this many diameters
-    preconditioner_ratio: float = 2.0
+    preconditioner_ratio: float = 1.0
     #: requested relative precision of the FMM
     fmm_eps: float = 1e-7
     #: largest dense point-sum kernel matrix the corrected backend stores (bytes)

@@ -49,6 +49,10 @@ from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 logger = logging.getLogger(__name__)
 
 
+#: the dense-LU preconditioner up to this many nodes, the sparse near-field LU beyond
+DENSE_LU_MAX = 1000
+
+
 class SolverError(RuntimeError):
     """A linear or nonlinear solve failed to converge (the message says which)."""
 
@@ -109,7 +113,7 @@ class VesicleModel:
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
                  viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
-                 volume_constraint: bool = False, dense_lu_max: int = 1000):
+                 volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator

@@ -40,25 +40,33 @@ def icosahedral_nodes(level: int) -> int:
     return 10 * 4**level + 2
 
 
-def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int) -> int:
-    """Peak bytes of a run's dense linear algebra (the dense single-layer backend).
+def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
+                    dense_matrix: bool = True, dense_lu: bool = True) -> int:
+    """Peak bytes of a run's linear algebra.
 
-    Every scheme keeps the (3N)² single-layer matrix (72 N² bytes). The semi-implicit schemes
-    also build, transiently, the (3N)² bending block and the strided copies of G
-    (~112 N² bytes) and the dense saddle matrix of size (3N + n_t)², and keep
-    ``lu_factorisations`` LU factorisations of it (8 (3N + n_t)² bytes each: one for
-    semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps). 0.5 GB is added
-    for everything else (operators, DOLFINx, numba).
+    A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes); the FMM and
+    matrix-free backends keep only the sparse near-field correction (about 160 pairs of
+    (3 × 3 × 3) blocks per node: 35 kB per node). With the dense LU preconditioner
+    (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, the (3N)²
+    bending block and the strided copies of G (~112 N² bytes) and the dense saddle matrix of
+    size (3N + n_t)², and keep ``lu_factorisations`` LU factorisations of it (8 (3N + n_t)²
+    bytes each: one for semi-implicit at a fixed step, two for semi-implicit-2 or adaptive
+    steps); the sparse near-field LU instead is counted at 60 kB per node and factorisation
+    (measured fill of SuperLU at 2562 nodes, with a factor 2 margin). 0.5 GB is added for
+    everything else (operators, DOLFINx, numba).
     """
     n, nt = int(n_nodes), int(n_tension)
-    total = 72 * n * n + 500 * 2**20
+    total = (72 * n * n if dense_matrix else 35_000 * n) + 500 * 2**20
     if lu_factorisations > 0:
-        total += 112 * n * n + 8 * (1 + lu_factorisations) * (3 * n + nt) ** 2
+        if dense_lu:
+            total += 112 * n * n + 8 * (1 + lu_factorisations) * (3 * n + nt) ** 2
+        else:
+            total += 60_000 * n * lu_factorisations
     return total
 
 
 def lu_factorisations(scene: Scene) -> int:
-    """Saddle-system LU factorisations a scene keeps (explicit schemes: 0, or 1 for the
+    """Saddle-system factorisations a scene keeps (explicit schemes: 0, or 1 for the
     semi-implicit initial relaxation)."""
     integ = integrator(scene.time.integrator)
     relaxation = 1 if scene.shape.relax_time > 0 else 0  # RELAX_METHOD is semi-implicit
@@ -82,16 +90,24 @@ def available_memory() -> int:
 def check_memory(scene: Scene, n_nodes: int, n_tension: int | None = None) -> None:
     """Refuse a scene whose dense solves would not fit in the available memory."""
     nt = n_nodes if n_tension is None else n_tension
+    from vesifem.bem.backends import kernel_fits, resolve_backend
+    from vesifem.dynamics.model import DENSE_LU_MAX
+
     lus = lu_factorisations(scene)
-    need = memory_estimate(n_nodes, nt, lus)
+    opts = scene.bem_options()
+    backend = resolve_backend(n_nodes, opts)
+    stored = backend == "dense" or (backend == "corrected" and kernel_fits(n_nodes, opts))
+    dense_lu = stored and n_nodes <= DENSE_LU_MAX
+    need = memory_estimate(n_nodes, nt, lus, stored, dense_lu)
     have = available_memory()
     if need > have:
         raise ResourceError(
-            f"{n_nodes} nodes with the {scene.time.integrator} integrator need about "
-            f"{need / 2**30:.1f} GiB (dense single layer"
-            f"{f' and {lus} saddle-system LU' if lus else ''}), "
+            f"{n_nodes} nodes with the {scene.time.integrator} integrator and the {backend} "
+            f"single layer need about {need / 2**30:.1f} GiB"
+            f"{' (a dense matrix)' if stored else ''}"
+            f"{f' and {lus} dense saddle-system LU' if lus and dense_lu else ''}, "
             f"but only {have / 2**30:.1f} GiB is available: use a lower [shape] level"
-            + (" or an explicit integrator" if lus else ""))
+            + (" or [bem] backend = 'auto'" if stored else ""))
 
 
 # -- the initial surface -----------------------------------------------------------------------

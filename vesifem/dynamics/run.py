@@ -184,7 +184,8 @@ def schedule(scene: Scene, dt_next: float | None = None) -> FixedSchedule | Adap
 def _model_kwargs(scene: Scene) -> dict[str, Any]:
     m = scene.model
     return dict(viscosity=m.viscosity, gmres_rtol=m.gmres_rtol,
-                area_relaxation=m.area_relaxation, volume_constraint=m.volume_constraint)
+                area_relaxation=m.area_relaxation, volume_constraint=m.volume_constraint,
+                bem_options=scene.bem_options())
 
 
 def _build(scene: Scene) -> tuple[SurfaceMesh, SurfaceOperator]:

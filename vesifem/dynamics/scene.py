@@ -40,6 +40,14 @@ Example (demos/scenes/wall_shear.toml)::
     [stop]
     energy_rate = 0.0        # stop when |dE/dt| / E falls below this (relaxations), 0 = off
 
+    [bem]
+    backend = "auto"         # single layer: "auto", "dense", "corrected" or "fmm"
+                             # (vesifem.bem.backends; auto: dense up to 700 nodes, the
+                             # corrected point sum up to 20000, fmm beyond)
+    correction_ratio = 4.0   # point-sum backends: exact integrals within this many
+                             # element diameters of each node
+    fmm_eps = 1e-7           # requested precision of the FMM
+
 Units are those of :mod:`vesifem.conventions` (R0 = 1; η = ``viscosity`` and κ = ``kappa``,
 default 1): ``ca`` is the capillary number Ca = ηγ̇R0³/κ, from which the shear rate
 γ̇ = Ca κ/η is derived; the reported time is γ̇t for Ca > 0 and tκ/η for Ca = 0. ``end``,
@@ -127,6 +135,13 @@ class StopSpec:
 
 
 @dataclass
+class BemSpec:
+    backend: str = "auto"
+    correction_ratio: float = 4.0
+    fmm_eps: float = 1e-7
+
+
+@dataclass
 class Scene:
     """A simulation set-up (see the module docstring for the fields and their units)."""
 
@@ -136,6 +151,7 @@ class Scene:
     time: TimeSpec = field(default_factory=TimeSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
     stop: StopSpec = field(default_factory=StopSpec)
+    bem: BemSpec = field(default_factory=BemSpec)
     base_dir: str = "."
 
     def __post_init__(self) -> None:
@@ -151,7 +167,7 @@ class Scene:
         kwargs: dict[str, Any] = {"name": d.get("name", name), "base_dir": base_dir}
         typ: Any
         for sec, typ in (("shape", ShapeSpec), ("model", ModelSpec), ("time", TimeSpec),
-                         ("output", OutputSpec), ("stop", StopSpec)):
+                         ("output", OutputSpec), ("stop", StopSpec), ("bem", BemSpec)):
             sub = d.get(sec, {})
             fields_ = {f.name: f for f in dataclasses.fields(typ)}
             bad = set(sub) - set(fields_)
@@ -202,7 +218,7 @@ class Scene:
 
     # -- checks ------------------------------------------------------------------------------
     def _check_finite(self) -> None:
-        for sec in ("shape", "model", "time", "output", "stop"):
+        for sec in ("shape", "model", "time", "output", "stop", "bem"):
             for f in dataclasses.fields(getattr(self, sec)):
                 v = getattr(getattr(self, sec), f.name)
                 if isinstance(v, float) and not math.isfinite(v):
@@ -266,6 +282,30 @@ class Scene:
             raise SceneError("[stop] area_tol, volume_tol must be > 0 and min_gap >= 0")
         if st.energy_rate < 0 or st.max_velocity <= 0:
             raise SceneError("[stop] energy_rate must be >= 0 and max_velocity > 0")
+        self._check_bem()
+
+    def _check_bem(self) -> None:
+        from vesifem.bem.backends import BACKENDS, fmm_available
+
+        b = self.bem
+        if b.backend not in BACKENDS:
+            raise SceneError(f"[bem] backend must be one of {BACKENDS}, got {b.backend!r}")
+        if b.backend == "fmm" and not fmm_available():
+            raise SceneError("[bem] backend = 'fmm' needs fmm3dpy, which is not installed "
+                             "(scripts/setup.sh installs it)")
+        if not 2.0 <= b.correction_ratio <= 20.0:
+            raise SceneError(f"[bem] correction_ratio must lie in [2, 20] element diameters, "
+                             f"got {b.correction_ratio}")
+        if not 0.0 < b.fmm_eps <= 1e-3:
+            raise SceneError(f"[bem] fmm_eps must lie in (0, 1e-3], got {b.fmm_eps}")
+
+    def bem_options(self):
+        """The :class:`vesifem.bem.BemOptions` of this scene."""
+        from vesifem.bem import BemOptions
+
+        b = self.bem
+        return BemOptions(backend=b.backend, correction_ratio=b.correction_ratio,
+                          fmm_eps=b.fmm_eps)
 
     def with_end(self, end: float) -> Scene:
         """The same scene with another end time (reported units)."""

@@ -1,0 +1,193 @@
+"""Single-layer backends: work-precision and seconds per semi-implicit step (not a test).
+
+Two tables, each configuration in its own subprocess so that its peak RSS is its own:
+
+* ``apply``: for each backend and mesh (642 ... 40962 nodes), the set-up seconds (assembly,
+  near-field quadrature and correction), the seconds per apply (median of 3), the velocity
+  error max|u - u_dense| / max|u_dense| against the dense full quadrature (applied
+  matrix-free where its matrix would not fit; not at 40962 nodes, where that reference alone
+  takes hours) and the peak RSS;
+* ``steps``: the paper's set-up (oblate v = 0.635 at h0 = 1.1, wall shear Ca = 2,
+  fem-p1-lumped, semi-implicit dt = 0.025) for ``--steps`` steps with ``backend = "auto"``,
+  all set-up (operator, first JIT-cache loads excluded by a warm-up process) amortised: s/step,
+  GMRES iterations per step, factorisations, peak RSS.
+
+Also the kernel throughput of the point-sum kernel matrix (Blake evaluations/s) against a
+numpy matmul's Gflop/s measured in the same process.
+
+Writes benchmarks/output/bench_backends_apply.csv and bench_backends_steps.csv.
+
+Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).parent / "output"
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def _shape(level: int):
+    from vesifem.dynamics.prepare import spheroid_mesh
+
+    mesh = spheroid_mesh(0.635, "oblate", level, 1)
+    P = np.asarray(mesh.points).copy()
+    P[:, 1] += 1.1 - P[:, 1].mean()
+    return mesh, P
+
+
+def apply_case(level: int, backend: str) -> dict:
+    from dataclasses import replace
+
+    from vesifem.bem import BemOptions, BemSurface
+    from vesifem.bem.backends import kernel_fits, make_single_layer
+
+    mesh, P = _shape(level)
+    n = P.shape[0]
+    f = np.sin(2 * P[:, [1, 2, 0]]) + 0.3
+    opts = BemOptions(backend=backend)
+    surf = BemSurface.from_mesh(mesh)
+    t0 = time.perf_counter()
+    S = make_single_layer(surf, P, True, 1.0, opts)
+    setup = time.perf_counter() - t0
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        u = S.apply(f)
+        times.append(time.perf_counter() - t0)
+    row = dict(backend=backend, nodes=n, setup_s=setup, apply_s=float(np.median(times)),
+               memory_gb=S.memory_bytes / 2**30, **{f"t_{k}": v for k, v in S.timings.items()})
+    if backend == "dense":
+        row["error"] = 0.0
+    elif n <= 10242:
+        ref_opts = replace(opts, backend="dense")
+        if kernel_fits(n, ref_opts):
+            uref = make_single_layer(surf, P, True, 1.0, ref_opts).apply(f)
+        else:  # the full quadrature, matrix-free
+            uref = surf.single_layer(P, True, 1.0, ref_opts).apply(f)
+        row["error"] = float(np.abs(u - uref).max() / np.abs(uref).max())
+    row["peak_rss_gb"] = _peak_rss_gb()
+    return row
+
+
+def step_case(level: int, steps: int) -> dict:
+    from vesifem.bem import BemOptions
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.operators import make_operator
+
+    t_start = time.perf_counter()
+    mesh, P = _shape(level)
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
+                         volume_constraint=True, bem_options=BemOptions(backend="auto"))
+    X = P.copy()
+    its, bem, tension = [], [], []
+    dt = 0.025
+    for _ in range(steps):
+        vf = model.solve_semi_implicit(X, dt)
+        X = X + dt * vf.velocity
+        its.append(vf.gmres_iterations)
+        bem.append(vf.timings["bem"])
+        tension.append(vf.timings["tension"])
+    total = time.perf_counter() - t_start
+    from vesifem.bem.backends import resolve_backend
+
+    return dict(nodes=P.shape[0], backend=resolve_backend(P.shape[0], model.bem_options),
+                steps=steps, s_per_step=total / steps, bem_s=float(np.median(bem)),
+                solve_s=float(np.median(tension)), gmres_median=float(np.median(its)),
+                gmres_max=int(max(its)), factorisations=model.preconditioner.factorisations,
+                peak_rss_gb=_peak_rss_gb())
+
+
+def throughput() -> dict:
+    """Blake evaluations/s of the point-sum kernel matrix and a numpy matmul's Gflop/s."""
+    from vesifem.bem.green import BLAKE
+    from vesifem.bem.point_sum import kernel_matrix
+
+    rng = np.random.default_rng(0)
+    n = 2562
+    y = rng.normal(size=(n, 3))
+    y[:, 1] = np.abs(y[:, 1]) + 0.5
+    out = np.empty((3 * n, 3 * n))
+    kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out)  # warm-up, page faults
+    t = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out)
+        t.append(time.perf_counter() - t0)
+    evals = n * n / float(np.median(t))
+    a = rng.normal(size=(2000, 2000))
+    a @ a
+    tm = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        a @ a
+        tm.append(time.perf_counter() - t0)
+    # Blake: 2 Stokeslets, the image doublet and the 9 stores, counted as 110 flops
+    return dict(kernel_evals_per_s=evals, kernel_gflops=110 * evals / 1e9,
+                matmul_gflops=2 * 2000**3 / float(np.median(tm)) / 1e9)
+
+
+def _sub(args: list[str]) -> dict | None:
+    r = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        print(r.stderr[-2000:])
+        return None
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main(levels, steps, step_levels):
+    from vesifem.bem.backends import fmm_available
+    from vesifem.io.tables import write_csv
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    apply_rows = []
+    for level in levels:
+        n = 10 * 4**level + 2
+        backends = ["dense", "corrected"] if n <= 10242 else ["corrected"]
+        if fmm_available():
+            backends.append("fmm")
+        if n > 10242:
+            backends = ["fmm"] if fmm_available() else []
+        for b in backends:
+            row = _sub(["--apply", str(level), b])
+            if row:
+                apply_rows.append(row)
+                print(json.dumps(row))
+                write_csv(OUT / "bench_backends_apply.csv", apply_rows)
+    step_rows = []
+    for level in step_levels:
+        row = _sub(["--step", str(level), str(steps)])
+        if row:
+            step_rows.append(row)
+            print(json.dumps(row))
+            write_csv(OUT / "bench_backends_steps.csv", step_rows)
+    tp = throughput()
+    print(json.dumps(tp))
+    write_csv(OUT / "bench_backends_throughput.csv", [tp])
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--apply":
+        print(json.dumps(apply_case(int(sys.argv[2]), sys.argv[3])))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--step":
+        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]))))
+    else:
+        ap = argparse.ArgumentParser(description=__doc__)
+        ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
+        ap.add_argument("--step-levels", type=int, nargs="+", default=[3, 4, 5])
+        ap.add_argument("--steps", type=int, default=20)
+        a = ap.parse_args()
+        main(a.levels, a.steps, a.step_levels)

@@ -1,0 +1,137 @@
+"""Single-layer backends (vesifem.bem.backends): the FMM point sum against the direct one,
+the corrected and fmm backends against the dense quadrature, and the near-field
+preconditioner's iteration counts."""
+
+import numpy as np
+import pytest
+
+from vesifem.bem import BemOptions, BemSurface
+from vesifem.bem.backends import fmm_available, fmm_point_sum, make_single_layer
+from vesifem.bem.green import BLAKE, OSEEN
+from vesifem.bem.point_sum import kernel_apply
+from vesifem.dynamics.scene import Scene, SceneError
+from vesifem.geometry import icosphere
+
+needs_fmm = pytest.mark.skipif(not fmm_available(), reason="fmm3dpy is not installed")
+
+
+@needs_fmm
+@pytest.mark.parametrize("wall", [False, True])
+def test_fmm_point_sum_equals_the_direct_sum(wall, rng):
+    """One Stokes FMM (free space), or one Stokes and one Laplace FMM with the half-space
+    representation of Gimbutas, Greengard & Veerapaneni (wall), against the direct O(N²) sum
+    of the Oseen/Blake tensors of vesifem.bem.green (an independent implementation: Blake
+    as written by Pozrikidis 1992), to the requested FMM precision."""
+    n = 400
+    y = rng.normal(size=(n, 3))
+    y[:, 1] = np.abs(y[:, 1]) + 0.05
+    F = rng.normal(size=(n, 3))
+    ref = np.empty((n, 3))
+    kernel_apply(BLAKE if wall else OSEEN, y, y, np.ones(n), F, True, 1 / (8 * np.pi), ref)
+    u = fmm_point_sum(y, F, wall, 1e-10)
+    assert np.abs(u - ref).max() < 1e-8 * np.abs(ref).max()
+
+
+def _case(level, kind):
+    m = icosphere(level)
+    P = m.points.copy()
+    if kind == "spheroid":
+        P *= [1.3, 0.6, 1.3]
+    if kind == "wall":  # the oblate spheroid at h/a = 1.1 above the wall
+        P *= [1.3, 0.6, 1.3]
+        P[:, 1] += 1.1 * 0.6
+    f = np.sin(2 * P[:, [1, 2, 0]]) + 0.3
+    return m, P, f
+
+
+def _error(level, kind, backend, ratio=4.0):
+    m, P, f = _case(level, kind)
+    surf = BemSurface.from_mesh(m)
+    wall = kind == "wall"
+    u_ref = make_single_layer(surf, P, wall, 1.0, BemOptions(backend="dense")).apply(f)
+    S = make_single_layer(surf, P, wall, 1.0,
+                          BemOptions(backend=backend, correction_ratio=ratio, fmm_eps=1e-9))
+    h = float(np.linalg.norm(P[m.triangles[:, 0]] - P[m.triangles[:, 1]], axis=1).max())
+    return float(np.abs(S.apply(f) - u_ref).max() / np.abs(u_ref).max()), h
+
+
+@pytest.mark.parametrize("kind", ["sphere", "spheroid", "wall"])
+def test_corrected_backend_agrees_with_the_dense_quadrature(kind):
+    """The point sum is each far element's vertex rule: its error per element is
+    O((h/d)²), which summed over the surface beyond the correction radius d = ρh is of order
+    h/ρ (relative, the leading term of the estimate ∫_{ρh} h² d⁻³ dS). Asserted: the error is
+    below h/ρ at 642 nodes and falls at first order, by at least 0.6x, from 642 to 2562
+    nodes (expected: 0.5x)."""
+    e3, h3 = _error(3, kind, "corrected")
+    e4, h4 = _error(4, kind, "corrected")
+    assert e3 < h3 / 4.0 and e4 < h4 / 4.0
+    assert e4 < 0.6 * e3
+
+
+@needs_fmm
+@pytest.mark.parametrize("kind", ["sphere", "wall"])
+def test_fmm_backend_equals_the_corrected_one(kind):
+    """Same point sum, same correction: the two backends differ by the FMM's precision."""
+    m, P, f = _case(3, kind)
+    surf = BemSurface.from_mesh(m)
+    wall = kind == "wall"
+    a = make_single_layer(surf, P, wall, 1.0, BemOptions(backend="corrected")).apply(f)
+    b = make_single_layer(surf, P, wall, 1.0,
+                          BemOptions(backend="fmm", fmm_eps=1e-10)).apply(f)
+    assert np.abs(a - b).max() < 1e-8 * np.abs(a).max()
+
+
+def test_matrix_free_corrected_equals_its_stored_matrix():
+    m, P, f = _case(2, "wall")
+    surf = BemSurface.from_mesh(m)
+    stored = make_single_layer(surf, P, True, 1.0, BemOptions(backend="corrected"))
+    free = make_single_layer(surf, P, True, 1.0,
+                             BemOptions(backend="corrected", kernel_bytes_max=0))
+    assert free.dense() is None and stored.dense() is not None
+    a, b = stored.apply(f), free.apply(f)
+    assert np.abs(a - b).max() < 1e-12 * np.abs(a).max()
+
+
+def test_bad_bem_settings_are_refused():
+    with pytest.raises(SceneError, match="backend"):
+        Scene.from_dict({"bem": {"backend": "multipole"}})
+    with pytest.raises(SceneError, match="fmm_eps"):
+        Scene.from_dict({"bem": {"fmm_eps": 0.5}})
+    with pytest.raises(SceneError, match="correction_ratio"):
+        Scene.from_dict({"bem": {"correction_ratio": 1.0}})
+
+
+def _iterations(level, explicit=False):
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.operators import make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", level, 1)
+    P = np.asarray(mesh.points).copy()
+    P[:, 1] += 1.1 - P[:, 1].mean()
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
+                         bem_options=BemOptions(backend="corrected"), dense_lu_max=0)
+    if explicit:
+        return model.solve(P).gmres_iterations
+    return model.solve_semi_implicit(P, 0.05).gmres_iterations
+
+
+#: the bound asserted on the preconditioned GMRES iterations, 162 to 10242 nodes
+MAX_ITERATIONS = 60
+
+
+@pytest.mark.parametrize("level", [2, 3])
+def test_near_field_preconditioner_bounds_the_iterations(level):
+    """Semi-implicit saddle system (dt = 0.05) and explicit tension solve, preconditioned by
+    the sparse near-field LU: GMRES to 1e-8 in at most MAX_ITERATIONS (the levels 4 and 5
+    are in the slow test)."""
+    assert _iterations(level) <= MAX_ITERATIONS
+    assert _iterations(level, explicit=True) <= MAX_ITERATIONS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("level", [4, 5])
+def test_near_field_preconditioner_bounds_the_iterations_fine(level):
+    assert _iterations(level) <= MAX_ITERATIONS
+    assert _iterations(level, explicit=True) <= MAX_ITERATIONS
