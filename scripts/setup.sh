@@ -10,7 +10,10 @@
 #    .venv/pip.conf) that pins numpy, scipy, numba and h5py to the Debian versions: an unpinned
 #    pip install would upgrade numpy and break the compiled DOLFINx/petsc4py extensions.
 # 3. vesifem itself, editable, with its PyPI-only dependencies (meshio, tqdm, matplotlib, pytest,
-#    ruff, mypy).
+#    ruff, mypy), and fmm3dpy==2.1.0 (the FMM single-layer backend) without its declared
+#    dependencies: its wheel asks for numpy>=1.26.4 but runs on Debian 12's numpy 1.24.2
+#    (tests/test_bem_backends.py checks it against the direct sums), and letting pip resolve
+#    it would replace the numpy DOLFINx is built against.
 #
 # Re-running it does nothing once everything is in place.
 set -euo pipefail
@@ -51,12 +54,14 @@ cat > .venv/pip.conf <<PIPEOF
 constraint = $(pwd)/.venv/constraints.txt
 PIPEOF
 
+FMM3DPY=2.1.0
 stamp=.venv/.vesifem-installed
-want=$(cat pyproject.toml .venv/constraints.txt | sha1sum | cut -d' ' -f1)
+want=$( (cat pyproject.toml .venv/constraints.txt; echo "fmm3dpy $FMM3DPY") | sha1sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing vesifem and its PyPI dependencies into .venv"
   .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "fmm3dpy==$FMM3DPY"
   echo "$want" > "$stamp"
 fi
 # Fail early, with a clear message, if the pinned stack does not import together.
-.venv/bin/python -c "import dolfinx, numpy, scipy, numba, meshio, gmsh; print('[setup] ok: dolfinx', dolfinx.__version__, 'numpy', numpy.__version__)"
+.venv/bin/python -c "import dolfinx, numpy, scipy, numba, meshio, gmsh, fmm3dpy; print('[setup] ok: dolfinx', dolfinx.__version__, 'numpy', numpy.__version__)"

@@ -121,7 +121,7 @@ def blocks_to_csr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs:
                   shape: tuple[int, int]) -> sp.csr_matrix:
     """The (3M, 3N) sparse matrix of per-pair element blocks (P, nmax, 3, 3) (duplicates
     summed)."""
-    P, nmax = blocks.shape[:2]
+    nmax = blocks.shape[1]
     d = dofs[pairs.elem]  # (P, nmax)
     valid = np.arange(nmax)[None, :] < ndofs[pairs.elem][:, None]
     k = np.arange(3)
