@@ -68,7 +68,8 @@ def apply_case(level: int, backend: str) -> dict:
         u = S.apply(f)
         times.append(time.perf_counter() - t0)
     row = dict(backend=backend, nodes=n, setup_s=setup, apply_s=float(np.median(times)),
-               memory_gb=S.memory_bytes / 2**30, **{f"t_{k}": v for k, v in S.timings.items()})
+               memory_gb=S.memory_bytes / 2**30, error=float("nan"),
+               setup_parts=" ".join(f"{k}={v:.3f}" for k, v in S.timings.items()))
     if backend == "dense":
         row["error"] = 0.0
     elif n <= 10242:

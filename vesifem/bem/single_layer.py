@@ -64,7 +64,7 @@ class BemOptions:
     #: largest dense point-sum kernel matrix the corrected backend stores (bytes)
     kernel_bytes_max: int = 3 * 2**30
     #: auto: dense quadrature up to this many dofs, FMM from ``auto_fmm_min`` on
-    auto_dense_max: int = 700
+    auto_dense_max: int = 3000
     auto_fmm_min: int = 20000
 
 

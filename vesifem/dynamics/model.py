@@ -50,7 +50,7 @@ logger = logging.getLogger(__name__)
 
 
 #: the dense-LU preconditioner up to this many nodes, the sparse near-field LU beyond
-DENSE_LU_MAX = 1000
+DENSE_LU_MAX = 3000
 
 
 class SolverError(RuntimeError):

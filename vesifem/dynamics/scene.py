@@ -42,7 +42,7 @@ Example (demos/scenes/wall_shear.toml)::
 
     [bem]
     backend = "auto"         # single layer: "auto", "dense", "corrected" or "fmm"
-                             # (vesifem.bem.backends; auto: dense up to 700 nodes, the
+                             # (vesifem.bem.backends; auto: dense up to 3000 nodes, the
                              # corrected point sum up to 20000, fmm beyond)
     correction_ratio = 4.0   # point-sum backends: exact integrals within this many
                              # element diameters of each node
