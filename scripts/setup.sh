@@ -9,8 +9,8 @@
 #    it sees dolfinx/petsc4py/basix/ffcx, and a pip constraint file inside the venv (referenced from
 #    .venv/pip.conf) that pins numpy, scipy, numba and h5py to the Debian versions: an unpinned
 #    pip install would upgrade numpy and break the compiled DOLFINx/petsc4py extensions.
-# 3. vesifem itself, editable, with its PyPI-only dependencies (meshio, tqdm, matplotlib, pytest,
-#    ruff, mypy), and fmm3dpy==2.1.0 (the FMM single-layer backend) without its declared
+# 3. vesifem itself, editable, with its PyPI-only dependencies (meshio, tqdm, matplotlib,
+#    dask and distributed pinned for the sweeps, pytest, ruff, mypy), and fmm3dpy==2.1.0 (the FMM single-layer backend) without its declared
 #    dependencies: its wheel asks for numpy>=1.26.4 but runs on Debian 12's numpy 1.24.2
 #    (tests/test_bem_backends.py checks it against the direct sums), and letting pip resolve
 #    it would replace the numpy DOLFINx is built against.
@@ -64,4 +64,4 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 # Fail early, with a clear message, if the pinned stack does not import together.
-.venv/bin/python -c "import dolfinx, numpy, scipy, numba, meshio, gmsh, fmm3dpy; print('[setup] ok: dolfinx', dolfinx.__version__, 'numpy', numpy.__version__)"
+.venv/bin/python -c "import dolfinx, numpy, scipy, numba, meshio, gmsh, fmm3dpy, distributed; print('[setup] ok: dolfinx', dolfinx.__version__, 'numpy', numpy.__version__)"

@@ -1,5 +1,6 @@
 """Command line: ``vesifem run SCENE.toml [--out DIR] [--end T]``, ``vesifem run --resume DIR
-[--end T]``, ``vesifem plot DIR``, ``vesifem demo``.
+[--end T]``, ``vesifem plot DIR``, ``vesifem demo``, ``vesifem sweep SWEEP.toml --out DIR
+[--scheduler ADDRESS]``, ``vesifem analyze DIR``.
 
 Exit codes: 0 completed; 1 a fault stopped the run (its reason in summary.json, the last
 checkpoint kept; also SIGINT/SIGTERM, status "interrupted"); 2 bad input, refused with one
@@ -89,6 +90,66 @@ def _plot(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    """Exit 0: every case finished (completed or recorded as failed); 2: bad sweep file."""
+    import distributed  # noqa: F401  (configures its loggers on import: quiet them after)
+
+    from vesifem.sweep.driver import run_sweep
+    from vesifem.sweep.spec import SweepError, SweepSpec
+
+    if not args.verbose:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+
+    try:
+        spec = SweepSpec.from_toml(args.sweep, _assignments(args.set or []))
+        if args.workers is not None:
+            if args.workers < 1:
+                raise SweepError(f"--workers must be >= 1, got {args.workers}")
+            from dataclasses import replace
+
+            spec = replace(spec, cluster=replace(spec.cluster, workers=args.workers))
+        out = Path(args.out)
+        rows = run_sweep(spec, out, scheduler=args.scheduler, progress=not args.quiet)
+    except SweepError as exc:
+        print(f"vesifem: invalid sweep: {exc}", file=sys.stderr)
+        return 2
+    failed = sum(r["status"] != "completed" for r in rows)
+    print(f"vesifem: sweep {spec.name}: {len(rows)} cases, {failed} failed; table in "
+          f"{out / 'results.csv'}")
+    return 0
+
+
+def _assignments(items: list[str]) -> dict:
+    """{"section.key": value} from KEY=VALUE strings (values read as TOML, else as text)."""
+    import tomllib
+
+    from vesifem.sweep.spec import SweepError
+
+    out = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq:
+            raise SweepError(f"--set {item!r}: expected section.key=value")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = text
+    return out
+
+
+def _analyze(args) -> int:
+    from vesifem.sweep.analysis import AnalysisError, analyze
+
+    try:
+        written = analyze(Path(args.dir), Path(args.out) if args.out else None)
+    except AnalysisError as exc:
+        print(f"vesifem: cannot analyze {args.dir}: {exc}", file=sys.stderr)
+        return 2
+    for p in written:
+        print(p)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="vesifem", description="3D vesicles in Stokes flow")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -105,15 +166,32 @@ def main(argv=None) -> int:
     d = sub.add_parser("demo", help="run the default demo scene (demos/scenes/demo.toml)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--quiet", action="store_true")
+    sw = sub.add_parser("sweep", help="run a family of scenes on Dask (resumable)")
+    sw.add_argument("sweep", help="sweep TOML file")
+    sw.add_argument("--out", required=True, help="sweep directory (re-run to continue)")
+    sw.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a "
+                    "LocalCluster as [cluster] says)")
+    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (overrides "
+                    "[cluster] workers)")
+    sw.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                    help="change a key of the base scene (repeatable), e.g. shape.level=2")
+    sw.add_argument("--quiet", action="store_true")
+    an = sub.add_parser("analyze", help="fits, tables and figures of a sweep directory")
+    an.add_argument("dir")
+    an.add_argument("--out", help="where to write (default DIR/analysis)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    for noisy in ("ffcx", "UFL", "root", "numba"):
+    for noisy in ("ffcx", "UFL", "root", "numba", "distributed"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     if args.cmd == "run":
         return _run(args)
     if args.cmd == "plot":
         return _plot(args)
+    if args.cmd == "sweep":
+        return _sweep(args)
+    if args.cmd == "analyze":
+        return _analyze(args)
     args.scene, args.resume, args.end = str(DEFAULT_DEMO), None, None
     return _run(args)
 

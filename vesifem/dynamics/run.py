@@ -250,7 +250,8 @@ class _Run:
         self.rejected = 0
         self.step_log: list = []  # (Attempt, β after it) of this process
         self.summary: dict = {"scene": scene.to_dict(), "versions": versions(),
-                              "status": "running", "time_unit": scene.time_label}
+                              "status": "running", "time_unit": scene.time_label,
+                              "nodes": int(mesh.n_points)}
 
     # -- set-up ----------------------------------------------------------------------------
     def start(self, resume: bool) -> None:

@@ -1,0 +1,282 @@
+"""Sweeps: bisection and saddle-node fits on synthetic data, sweep files, and the quick sweep
+on a real LocalCluster of 2 workers (resume, skip, failure)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vesifem.sweep.analysis import analyze, fit_saddle_node
+from vesifem.sweep.bisect import max_cases, next_values
+from vesifem.sweep.spec import SweepError, SweepSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = ROOT / "demos" / "sweeps" / "quick.toml"
+
+
+# -- bisection -------------------------------------------------------------------------------
+
+def _bisect(threshold: float, low: float, high: float, width: float, log: bool = False):
+    results: dict[float, bool | None] = {}
+    for _ in range(100):
+        br = next_values(results, low, high, width, log)
+        if br.status != "running":
+            return br, len(results)
+        for v in br.pending:
+            results[v] = v > threshold
+    raise AssertionError("the bisection did not end")
+
+
+@pytest.mark.parametrize("threshold", [0.1234, 0.537, 1.999])
+def test_bisection_brackets_a_known_threshold(threshold):
+    br, n = _bisect(threshold, 0.05, 2.0, 0.01)
+    assert br.status == "converged"
+    assert br.low < threshold < br.high and br.high - br.low <= 0.01
+    assert n <= max_cases(0.05, 2.0, 0.01)
+
+
+def test_geometric_bisection_has_a_relative_width():
+    for threshold in (0.03, 0.07, 0.52, 1.7):
+        br, n = _bisect(threshold, 0.02, 2.0, 0.05, log=True)
+        assert br.status == "converged" and br.low < threshold < br.high
+        assert br.high / br.low <= 1.05 * (1 + 1e-12)
+        assert n <= max_cases(0.02, 2.0, 0.05, log=True)
+
+
+def test_bisection_reports_out_of_range_failed_and_non_monotone():
+    assert next_values({}, 0.1, 1.0, 0.1).pending == (0.1, 1.0)
+    assert next_values({0.1: True, 1.0: True}, 0.1, 1.0, 0.1).status == "below_range"
+    assert next_values({0.1: False, 1.0: False}, 0.1, 1.0, 0.1).status == "above_range"
+    assert next_values({0.1: None, 1.0: True}, 0.1, 1.0, 0.1).status == "failed"
+    assert next_values({0.1: False, 1.0: True, 0.55: None}, 0.1, 1.0, 0.1).status == "failed"
+    assert next_values({0.1: False, 1.0: True, 0.3: True, 0.6: False}, 0.1, 1.0,
+                       0.01).status == "non_monotone"
+
+
+# -- saddle-node fit -------------------------------------------------------------------------
+
+def _synthetic(seed: int, noise: float, ca_c=0.5, A=2.0, t_inf=3.0, p=0.5):
+    ca = np.array([0.52, 0.54, 0.57, 0.62, 0.7, 0.85, 1.1, 1.5, 2.0, 3.0])
+    t = A * (ca - ca_c) ** (-p) + t_inf
+    return ca, t * (1 + noise * np.random.default_rng(seed).standard_normal(ca.size))
+
+
+def test_saddle_node_fit_recovers_the_threshold_and_its_interval_covers():
+    """Exact data: Ca_c to the profile grid's resolution. Noisy data (2 % relative): the
+    95 % profile interval covers the true Ca_c in at least 80 % of 40 samples (binomial:
+    P(coverage < 80 % | 95 %) ≈ 1e-3) and the estimate is within 0.02."""
+    ca, t = _synthetic(0, 0.0)
+    f = fit_saddle_node(ca, t)
+    assert abs(f.ca_c - 0.5) < 1e-3 and abs(f.amplitude - 2.0) < 1e-2
+    assert abs(f.t_inf - 3.0) < 2e-2 and abs(f.exponent - 0.5) <= 0.01
+    covered = 0
+    for seed in range(40):
+        ca, t = _synthetic(seed, 0.02)
+        f = fit_saddle_node(ca[:9] if seed % 2 else ca, t[:9] if seed % 2 else t,
+                            free_exponent=False)
+        assert abs(f.ca_c - 0.5) < 0.02
+        covered += bool(f.ca_c_low <= 0.5 <= f.ca_c_high)
+    assert covered >= 32
+
+
+def test_free_exponent_fit_finds_the_saddle_node_exponent():
+    """The free-exponent fit of noisy saddle-node data lies in [0.4, 0.6] (the issue's
+    target band) and its interval contains 1/2; data with p = 1 are told apart."""
+    for seed in (1, 2, 3):
+        f = fit_saddle_node(*_synthetic(seed, 0.01))
+        assert 0.4 <= f.exponent <= 0.6
+        assert f.exponent_low <= 0.5 <= f.exponent_high
+    g = fit_saddle_node(*_synthetic(4, 0.01, p=1.0))
+    assert g.exponent_low > 0.6
+
+
+def test_fit_needs_four_points():
+    from vesifem.sweep.analysis import AnalysisError
+
+    with pytest.raises(AnalysisError, match=">= 4"):
+        fit_saddle_node([1.0, 2.0, 3.0], [5.0, 4.0, 3.5])
+
+
+# -- sweep files -----------------------------------------------------------------------------
+
+def test_sweep_file_expands_points_and_axes(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('[base.shape]\nlevel = 2\n[grid]\n"model.ca" = [0.5, 1.0]\n'
+                 '[[grid.points]]\n"shape.reduced_volume" = 0.6\n"model.wall" = true\n'
+                 '[[grid.points]]\n"shape.reduced_volume" = 0.7\n"model.wall" = false\n')
+    s = SweepSpec.from_toml(p)
+    assert len(s.points()) == 4
+    assert s.points()[3] == {"shape.reduced_volume": 0.7, "model.wall": False,
+                             "model.ca": 1.0}
+    sc = s.scene(s.points()[3])
+    assert sc.model.ca == 1.0 and sc.shape.reduced_volume == 0.7 and not sc.model.wall
+    s2 = SweepSpec.from_toml(p, {"model.ca": 2.0, "shape.level": 3})  # --set: axis, base
+    assert [pt["model.ca"] for pt in s2.points()] == [2.0, 2.0]
+    assert s2.scene(s2.points()[0]).shape.level == 3
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[grid]\n"model.cax" = [1.0]\n', "not a scene key"),
+    ('[grid]\n"model.ca" = [-1.0]\n', "ca"),
+    ('[bisect]\nkey = "model.ca"\nlow = 2.0\nhigh = 1.0\nwidth = 0.1\n', "low < high"),
+    ('[bisect]\nkey = "model.ca"\nlow = 0.0\nhigh = 1.0\nwidth = 0.1\nlog = true\n', "low > 0"),
+    ('[bisect]\nkey = "model.wall"\nlow = 0.0\nhigh = 1.0\nwidth = 0.1\n', "number-valued"),
+    ('[bisect]\nkey = "model.ca"\nlow = 0.1\nhigh = 1.0\n', "needs ['width']"),
+    ('[relax]\nenergy_rate = 0.0\n', "energy_rate"),
+    ('[cluster]\nworkers = 0\n', "workers"),
+    ('[gird]\n', "unknown sweep section"),
+])
+def test_bad_sweep_files_are_refused_with_one_line(tmp_path, text, message, capsys):
+    from vesifem.cli.main import main
+
+    p = tmp_path / "bad.toml"
+    p.write_text("[base.shape]\nlevel = 2\n" + text)
+    with pytest.raises(SweepError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        SweepSpec.from_toml(p)
+    assert main(["sweep", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vesifem: invalid sweep:")
+    assert not (tmp_path / "o").exists()
+
+
+# -- the quick sweep on a LocalCluster --------------------------------------------------------
+
+def _table(path: Path) -> list[dict]:
+    from vesifem.io.tables import read_csv
+
+    rows = read_csv(path)
+    for r in rows:
+        r.pop("seconds")
+    return rows
+
+
+@pytest.fixture(scope="module")
+def quick_sweep(tmp_path_factory):
+    from vesifem.sweep.driver import run_sweep
+
+    out = tmp_path_factory.mktemp("quick")
+    spec = SweepSpec.from_toml(QUICK)
+    run_sweep(spec, out, progress=False)
+    return spec, out
+
+
+def test_quick_sweep_brackets_its_threshold_with_shared_shapes(quick_sweep):
+    from vesifem.io.tables import read_csv
+
+    spec, out = quick_sweep
+    rows = read_csv(out / "results.csv")
+    assert rows and all(r["status"] == "completed" for r in rows)
+    assert all(r["nodes"] == "162" for r in rows)
+    (br,) = read_csv(out / "brackets.csv")
+    assert br["status"] == "converged"
+    lo, hi = float(br["low"]), float(br["high"])
+    assert hi / lo - 1 <= spec.bisect.width * (1 + 1e-9) or hi - lo <= spec.bisect.width
+    # the bracket is consistent with every case: transitions above it, none below
+    for r in rows:
+        ca, moved = float(r["ca"]), r["t_tr"] != ""
+        if ca >= hi:
+            assert moved, r["case"]
+        if ca <= lo:
+            assert not moved, r["case"]
+    shapes = list((out / "shapes").iterdir())
+    assert len(shapes) == 1  # one relaxation for all Ca
+    info = json.loads((shapes[0] / "shape.json").read_text())
+    assert info["converged"] and all(float(r["energy_8pi"]) == info["energy_8pi"] for r in rows)
+    # each case started from the shared shape, with the relaxed v
+    for r in rows:
+        assert abs(float(r["reduced_volume_final"]) - 0.70) < 2e-3
+
+
+def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
+    from vesifem.sweep.driver import run_sweep
+
+    spec, out = quick_sweep
+    before = (out / "results.csv").read_text()
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "cases").glob("*/summary.json")}
+    run_sweep(spec, out, progress=False)
+    assert (out / "results.csv").read_text() == before
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
+    """A case left mid-run (checkpoint, summary "interrupted") is resumed, not restarted,
+    and the sweep ends with the same table as the uninterrupted one."""
+    from vesifem.dynamics.scene import Scene
+    from vesifem.sweep import cases
+    from vesifem.sweep.driver import THREAD_VARIABLES, SweepRun, run_sweep
+
+    spec, done = quick_sweep
+    out = tmp_path / "again"
+    shutil.copytree(done / "shapes", out / "shapes")
+    sr = SweepRun(spec, out)
+    g = sr.groups[0]
+    d = sr.case_dir(g, spec.bisect.high)
+    shape = json.loads(next((out / "shapes").glob("*/shape.json")).read_text())
+    shape["file"] = str(next((out / "shapes").glob("*/final.vtu")))
+    scene = Scene.from_dict(cases.with_shape(spec.scene_dict(g.point, spec.bisect.high), shape),
+                            name=d.name, base_dir=spec.base_dir)
+    d.mkdir(parents=True)
+    (d / "partial.toml").write_text(scene.to_toml())
+    # the first 25 steps in a process with the workers' thread counts (bitwise resumable)
+    env = dict(os.environ, **{v: "1" for v in THREAD_VARIABLES})
+    code = ("import sys; from vesifem.dynamics.run import run; "
+            "from vesifem.dynamics.scene import Scene; "
+            "run(Scene.from_toml(sys.argv[1]), out=sys.argv[2], progress=False, max_steps=25)")
+    subprocess.run([sys.executable, "-c", code, str(d / "partial.toml"), str(d)], env=env,
+                   check=True)
+    s = json.loads((d / "summary.json").read_text())
+    s["status"] = "interrupted"
+    (d / "summary.json").write_text(json.dumps(s))
+    run_sweep(spec, out, progress=False)
+    assert json.loads((d / "summary.json").read_text()).get("resumed_from_step", 0) > 0
+    assert _table(out / "results.csv") == _table(done / "results.csv")
+
+
+def test_failed_case_is_recorded_and_not_retried(tmp_path):
+    from vesifem.io.tables import read_csv
+    from vesifem.sweep.driver import run_sweep
+
+    p = tmp_path / "fail.toml"
+    p.write_text(QUICK.read_text().replace("[relax]", "[base.stop]\nmax_velocity = 1e-6\n\n"
+                                           "[relax]")
+                 .replace('scene = "../scenes/wall_shear.toml"',
+                          f'scene = "{ROOT / "demos" / "scenes" / "wall_shear.toml"}"'))
+    spec = SweepSpec.from_toml(p)
+    spec = replace(spec, bisect=None, grid=(("model.ca", (2.0,)), *spec.grid))
+    out = tmp_path / "o"
+    run_sweep(spec, out, progress=False)
+    (row,) = read_csv(out / "results.csv")
+    # the shared relaxation blew up first: the case is failed with that reason
+    assert row["status"] == "failed" and "velocity" in row["reason"]
+    assert "relaxation" in row["reason"]
+    marks = [*out.glob("shapes/*/summary.json"), *out.glob("cases/*/sweep_failure.json")]
+    assert len(marks) == 2
+    stamps = {p: p.stat().st_mtime_ns for p in marks}
+    run_sweep(spec, out, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in marks} == stamps  # not retried
+    assert read_csv(out / "results.csv") == [row]
+
+
+def test_analyze_writes_the_threshold_table_and_figures(quick_sweep, tmp_path):
+    from vesifem.io.tables import read_csv
+
+    _, out = quick_sweep
+    written = analyze(out, tmp_path / "a")
+    names = {p.name for p in written}
+    assert {"ca_c.csv", "comparison.md", "ttr_vs_ca.png", "phase_diagram.png"} <= names
+    table = read_csv(tmp_path / "a" / "ca_c.csv")
+    (bis,) = [t for t in table if t["method"].startswith("bisection")]
+    (fit,) = [t for t in table if t["method"].startswith("fit")]
+    # the fitted threshold lies below the smallest Ca that transitioned (the law diverges
+    # there) and its interval is finite
+    assert float(fit["ca_c"]) < float(bis["ca_c_high"])
+    assert math.isfinite(float(fit["ca_c_low"]))

@@ -1,0 +1,363 @@
+"""Fits, tables and figures of a sweep directory (``vesifem analyze DIR``).
+
+Saddle-node fits. Near the threshold of a saddle-node bifurcation the transition time
+diverges as t_tr = A (Ca - Ca_c)^(-p) + t∞ with p = 1/2 (the paper, eq. of its Fig. 3a:
+the normal form ẋ = r + x² takes a time ∝ 1/√r to pass the bottleneck). :func:`fit_saddle_node`
+fits it to the transitioning cases of one (v, wall) group:
+
+* p = 1/2 fixed: for a given Ca_c the model is linear in (A, t∞), so Ca_c is found by
+  minimising the residual sum of squares RSS(Ca_c) of that linear fit (a profile), and its
+  95 % interval is the profile-likelihood one, {Ca_c : RSS(Ca_c) <= RSS_min (1 + F/(n-3))},
+  F the 95 % quantile of F(1, n-3) (exact for a linear model, the usual approximation here);
+* p free: a 2D profile over (Ca_c, p), p's interval the same way with F(1, n-4).
+
+The bisection's bracket (``brackets.csv``) is reported beside it: a case that has not
+transitioned by the horizon counts as below, so the bracket's upper end is an upper bound of
+Ca_c at that horizon, not an estimate of it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import optimize, stats
+
+from vesifem.io.tables import read_csv
+
+logger = logging.getLogger(__name__)
+
+#: Ca_c from the paper's text (Degonville, Boedec & Leonetti, "Oblate to prolate transition
+#: of a vesicle under flow", section "Oblate to prolate transition"): (v, wall) -> Ca_c, the
+#: wall at h0 = 1.1 R0. v = 0.648 is 0.68 with the area-based length of Spann et al. 2014.
+PAPER_CA_C = {(0.59, True): 0.88, (0.59, False): 1.05, (0.63, True): 0.515,
+              (0.635, True): 0.52, (0.648, True): 0.44, (0.725, True): 0.07}
+
+
+class AnalysisError(ValueError):
+    """The directory holds no sweep results to analyze (the message says what is missing)."""
+
+
+@dataclass(frozen=True)
+class SaddleNodeFit:
+    """t_tr = A (Ca - Ca_c)^(-p) + t∞ fitted to n points (95 % intervals)."""
+
+    ca_c: float
+    ca_c_low: float
+    ca_c_high: float
+    amplitude: float
+    t_inf: float
+    exponent: float
+    exponent_low: float
+    exponent_high: float
+    n: int
+    rms: float  # root-mean-square relative residual
+
+
+def _linear_fit(x: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
+    """(A, t∞, RSS) of t ≈ A x + t∞ in relative residuals, Σ((t - A x - t∞)/t)² (the
+    discretisation error of a transition time is relative to it)."""
+    w = 1.0 / t
+    a, b, y = x * w, w, np.ones_like(t)  # rows (A x + t∞)/t ≈ 1
+    saa, sab, sbb = a @ a, a @ b, b @ b
+    say, sby = a @ y, b @ y
+    det = saa * sbb - sab * sab
+    A = (say * sbb - sby * sab) / det
+    tinf = (saa * sby - sab * say) / det
+    r = y - A * a - tinf * b
+    return float(A), float(tinf), float(r @ r)
+
+
+def _profile(ca: np.ndarray, t: np.ndarray, p: float, grid: np.ndarray) -> np.ndarray:
+    return np.array([_linear_fit((ca - c) ** (-p), t)[2] for c in grid])
+
+
+def _interval(grid: np.ndarray, rss: np.ndarray, n: int, k: int,
+              rss_min: float) -> tuple[float, float]:
+    """Ends of the profile-likelihood 95 % interval on ``grid`` (widened by one grid spacing
+    on each side; NaN where it reaches the grid's end: not bounded by the data)."""
+    level = rss_min * (1 + stats.f.ppf(0.95, 1, n - k) / (n - k))
+    inside = np.flatnonzero(rss <= level)
+    if inside.size == 0:  # the minimum falls between grid points
+        inside = np.array([int(np.argmin(rss))])
+    lo = grid[inside[0] - 1] if inside[0] > 0 else math.nan
+    hi = grid[inside[-1] + 1] if inside[-1] < grid.size - 1 else math.nan
+    return float(lo), float(hi)
+
+
+def fit_saddle_node(ca, t_tr, ca_c_min: float = 0.0,
+                    free_exponent: bool = True) -> SaddleNodeFit:
+    """Fit the saddle-node law to transition times (see the module docstring).
+
+    Args:
+        ca: (n,) capillary numbers of transitioning cases (n >= 4; >= 5 for the exponent).
+        t_tr: (n,) their transition times (reported units).
+        ca_c_min: lower end of the search for Ca_c (Ca_c > 0 physically).
+        free_exponent: also fit p (needs n >= 5; NaN otherwise or when off).
+
+    Raises:
+        AnalysisError: fewer than 4 points.
+    """
+    ca, t = np.asarray(ca, float), np.asarray(t_tr, float)
+    n = ca.size
+    if n < 4:
+        raise AnalysisError(f"a saddle-node fit needs >= 4 transitioning cases, got {n}")
+    top = ca.min() * (1 - 1e-6)
+    lo_c = max(ca_c_min, 0.0)
+
+    def rss_c(c: float, p: float = 0.5) -> float:
+        return _linear_fit((ca - c) ** (-p), t)[2]
+
+    def best_c(p: float) -> tuple[float, float]:
+        """Ca_c minimising the RSS at exponent p: a grid, then a bounded polish."""
+        g = np.linspace(lo_c, top, 401)
+        r = np.array([rss_c(c, p) for c in g])
+        i = int(np.argmin(r))
+        a, b = g[max(i - 1, 0)], g[min(i + 1, g.size - 1)]
+        m = optimize.minimize_scalar(lambda c: rss_c(c, p), bounds=(a, b), method="bounded",
+                                     options={"xatol": 1e-10 * max(top, 1.0)})
+        return (float(m.x), float(m.fun)) if m.fun <= r[i] else (float(g[i]), float(r[i]))
+
+    c_best, r_best = best_c(0.5)
+    grid = np.linspace(lo_c, top, 2001)
+    lo, hi = _interval(grid, _profile(ca, t, 0.5, grid), n, 3, r_best)
+    A, tinf, r = _linear_fit((ca - c_best) ** -0.5, t)
+    p_est, p_lo, p_hi = math.nan, math.nan, math.nan
+    if free_exponent and n >= 5:
+        ps = np.linspace(0.1, 2.0, 96)
+        prof = np.array([best_c(p)[1] for p in ps])
+        j = int(np.argmin(prof))
+        m = optimize.minimize_scalar(lambda p: best_c(p)[1],
+                                     bounds=(ps[max(j - 1, 0)], ps[min(j + 1, ps.size - 1)]),
+                                     method="bounded", options={"xatol": 1e-6})
+        p_est = float(m.x)
+        p_lo, p_hi = _interval(ps, prof, n, 4, min(float(m.fun), float(prof[j])))
+    return SaddleNodeFit(c_best, lo, hi, A, tinf, p_est, p_lo, p_hi, n, math.sqrt(r / n))
+
+
+# -- reading a sweep directory ---------------------------------------------------------------
+
+def _num(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def load_results(sweep_dir: Path) -> tuple[list[dict], list[dict], dict]:
+    """(results rows, bracket rows, the sweep as stored) of a sweep directory."""
+    res = sweep_dir / "results.csv"
+    if not res.is_file():
+        raise AnalysisError(f"no results.csv in {sweep_dir} (not a sweep directory)")
+    rows = read_csv(res)
+    brackets = read_csv(sweep_dir / "brackets.csv") if (sweep_dir / "brackets.csv").is_file() \
+        else []
+    spec = json.loads((sweep_dir / "sweep.json").read_text()) \
+        if (sweep_dir / "sweep.json").is_file() else {}
+    return rows, brackets, spec
+
+
+def _key(row: dict) -> tuple[float, bool]:
+    return (round(_num(row.get("reduced_volume")), 6), row.get("wall", "true") == "true")
+
+
+def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict], list[dict]]:
+    """Per (v, wall) group: the Ca_c rows of ca_c.csv (fit and bisection) and the fit rows."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(_key(r), []).append(r)
+    out, fits = [], []
+    for key in sorted(groups):
+        rs = groups[key]
+        done = [r for r in rs if r["status"] == "completed"]
+        first = rs[0]
+        common = dict(v=key[0], wall=key[1], nodes=first.get("nodes", ""),
+                      dt_or_tol=first["tol"] if first.get("tol") else first.get("dt"),
+                      horizon=first.get("horizon", ""))
+        tr = [(float(r["ca"]), float(r["t_tr"])) for r in done if math.isfinite(_num(r["t_tr"]))]
+        if len(tr) >= 4:
+            ca, t = map(np.array, zip(*sorted(tr), strict=True))
+            f = fit_saddle_node(ca, t)
+            out.append(dict(common, ca_c=f.ca_c, ca_c_low=f.ca_c_low, ca_c_high=f.ca_c_high,
+                            method=f"fit t_tr = A/sqrt(Ca - Ca_c) + t_inf ({f.n} cases, "
+                                   "95% profile interval)"))
+            fits.append(dict(v=key[0], wall=key[1], **asdict(f)))
+        for b in brackets:
+            if _key(b) == key:
+                out.append(dict(common, ca_c=math.nan, ca_c_low=_num(b["low"]),
+                                ca_c_high=_num(b["high"]),
+                                method=f"bisection ({b['status']}; no transition by the "
+                                       "horizon = below)"))
+    return out, fits
+
+
+# -- figures ---------------------------------------------------------------------------------
+
+def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
+    import matplotlib as mpl
+
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fitd = {(f["v"], f["wall"]): f for f in fits}
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(_key(r), []).append(r)
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for key in sorted(groups):
+        pts = sorted((float(r["ca"]), float(r["t_tr"])) for r in groups[key]
+                     if r["status"] == "completed" and math.isfinite(_num(r["t_tr"])))
+        if not pts:
+            continue
+        ca, t = map(np.array, zip(*pts, strict=True))
+        line = ax.plot(ca, t, "o" if key[1] else "s", label=f"v = {key[0]:g}"
+                       f"{'' if key[1] else ' (free)'}")[0]
+        f = fitd.get(key)
+        if f is not None:
+            c = np.linspace(f["ca_c"] + 1e-3 * (ca.max() - f["ca_c"]), ca.max(), 200)
+            ax.plot(c, f["amplitude"] / np.sqrt(c - f["ca_c"]) + f["t_inf"],
+                    "-" if key[1] else "--", color=line.get_color())
+    ax.set_xscale("log")
+    ax.set_xlabel("Ca")
+    ax.set_ylabel(r"$\dot\gamma t_{tr}$")
+    ax.legend(fontsize=7)
+    ax.set_title("transition time (Fig. 3a)")
+    written.append(out / "ttr_vs_ca.png")
+    fig.savefig(written[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for wall, style in ((True, "-o"), (False, "--s")):
+        pts = sorted((t["v"], t["ca_c"]) for t in table
+                     if t["wall"] == wall and t["method"].startswith("fit"))
+        if pts:
+            ax.plot(*zip(*pts, strict=True), style,
+                    label=f"Ca_c fit ({'wall' if wall else 'free'})")
+        for key, rs in groups.items():
+            if key[1] != wall:
+                continue
+            for r in rs:
+                if r["status"] != "completed":
+                    continue
+                prolate = math.isfinite(_num(r["t_tr"]))
+                ax.plot(key[0] + (0 if wall else 0.002), float(r["ca"]),
+                        "^" if prolate else "v", ms=4, alpha=0.6,
+                        color="tab:red" if prolate else "tab:blue", mfc="none" if not wall
+                        else None)
+    pv = sorted(PAPER_CA_C.items())
+    ax.plot([k[0] for k, _ in pv if k[1]], [c for k, c in pv if k[1]], "k*", ms=9,
+            label="paper (wall)")
+    ax.plot([k[0] for k, _ in pv if not k[1]], [c for k, c in pv if not k[1]], "kx", ms=9,
+            label="paper (free)")
+    ax.set_yscale("log")
+    ax.set_xlabel("reduced volume v")
+    ax.set_ylabel("Ca")
+    ax.set_title("phase diagram (Fig. 4b): ▲ prolate by the horizon, ▼ stays oblate")
+    ax.legend(fontsize=7)
+    written.append(out / "phase_diagram.png")
+    fig.savefig(written[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for key in sorted(groups):
+        f = fitd.get(key)
+        rs = [r for r in groups[key] if r["status"] == "completed"]
+        if f is None or not rs:
+            continue
+        beta = np.array([_num(r["beta"]) for r in rs])
+        ca = np.array([float(r["ca"]) for r in rs])
+        o = np.argsort(ca)
+        ax.plot(ca[o] / f["ca_c"], beta[o] / np.nanmax(beta), "o-" if key[1] else "s--",
+                label=f"v = {key[0]:g}{'' if key[1] else ' (free)'}")
+    ax.set_xscale("log")
+    ax.set_xlabel(r"Ca / Ca$_c$")
+    ax.set_ylabel(r"$\beta / \beta_{max}$ at the horizon")
+    ax.set_title("shape branches (Fig. 4a)")
+    ax.legend(fontsize=7)
+    written.append(out / "beta_vs_ca.png")
+    fig.savefig(written[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    written += _lift_plots(rows, sweep_dir, out, plt)
+    return written
+
+
+def _lift_plots(rows, sweep_dir: Path, out: Path, plt) -> list[Path]:
+    """h(γ̇t) and the lift velocity dh/d(γ̇t) against h of every wall case (Fig. 5)."""
+    from vesifem.dynamics.outputs import read_diagnostics
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    any_ = False
+    for r in sorted(rows, key=lambda r: (_key(r), float(r["ca"]))):
+        d = sweep_dir / "cases" / r["case"] / "diagnostics.csv"
+        if r.get("wall") != "true" or not d.is_file():
+            continue
+        diag = read_diagnostics(d)
+        if diag["t"].size < 3:
+            continue
+        any_ = True
+        lab = f"v={_key(r)[0]:g} Ca={float(r['ca']):.3g}"
+        a1.plot(diag["t"], diag["height"], lw=0.8, label=lab)
+        a2.plot(diag["height"][1:], diag["lift_velocity"][1:], lw=0.8)
+    if not any_:
+        plt.close(fig)
+        return []
+    a1.set_xlabel(r"$\dot\gamma t$")
+    a1.set_ylabel("h / R0")
+    a2.set_xlabel("h / R0")
+    a2.set_ylabel(r"lift velocity $\dot h / (\dot\gamma R_0)$")
+    a1.legend(fontsize=5, ncol=2)
+    path = out / "lift.png"
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return [path]
+
+
+def _write(path: Path, rows: list[dict]) -> Path:
+    from vesifem.io.tables import write_csv
+
+    if rows:
+        write_csv(path, rows)
+    return path
+
+
+def comparison_markdown(table: list[dict]) -> str:
+    """A Markdown table of Ca_c beside the paper's values."""
+    lines = ["| v | wall | Ca_c (fit, 95 % interval) | bisection bracket | paper | nodes | "
+             "horizon |", "|---|---|---|---|---|---|---|"]
+    keys = sorted({(t["v"], t["wall"]) for t in table})
+    for k in keys:
+        fit = next((t for t in table if (t["v"], t["wall"]) == k
+                    and t["method"].startswith("fit")), None)
+        bis = next((t for t in table if (t["v"], t["wall"]) == k
+                    and t["method"].startswith("bisection")), None)
+        f = "–" if fit is None else \
+            f"{fit['ca_c']:.3f} [{fit['ca_c_low']:.3f}, {fit['ca_c_high']:.3f}]"
+        b = "–" if bis is None else f"({bis['ca_c_low']:.3g}, {bis['ca_c_high']:.3g}]"
+        p = PAPER_CA_C.get((round(k[0], 6), k[1]))
+        first = fit if fit is not None else bis
+        assert first is not None
+        lines.append(f"| {k[0]:g} | {'yes' if k[1] else 'no'} | {f} | {b} | "
+                     f"{'–' if p is None else p} | {first['nodes']} | {first['horizon']} |")
+    return "\n".join(lines) + "\n"
+
+
+def analyze(sweep_dir: Path, out: Path | None = None) -> list[Path]:
+    """Write ca_c.csv, fits.csv, comparison.md and the figures of a sweep directory."""
+    rows, brackets, _ = load_results(sweep_dir)
+    if "ca" not in (rows[0] if rows else {}):
+        raise AnalysisError("the sweep varies no Ca (model.ca): nothing to fit")
+    out = out or sweep_dir / "analysis"
+    out.mkdir(parents=True, exist_ok=True)
+    table, fits = threshold_table(rows, brackets)
+    written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits)]
+    (out / "comparison.md").write_text(comparison_markdown(table))
+    written.append(out / "comparison.md")
+    written += _plots(rows, table, fits, sweep_dir, out)
+    return [p for p in written if p.exists()]

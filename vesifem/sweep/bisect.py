@@ -1,0 +1,91 @@
+"""Bracketing a threshold by bisection, as a pure function of the results so far.
+
+A criterion maps a finished case's row (:mod:`vesifem.sweep.cases`) to True (above the
+threshold: e.g. the run transitioned), False (below) or None (no answer: the case failed).
+The threshold x_c of a monotone criterion is bracketed by the largest value known below and
+the smallest known above; :func:`next_values` says what to run next, given every result so far,
+so that a sweep that is stopped and restarted continues the same bisection.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+
+def transitioned(row: dict) -> bool | None:
+    """Criterion "transition": β crossed 0 (oblate to prolate) before the horizon."""
+    if row.get("status") != "completed":
+        return None
+    t = row.get("t_tr")
+    return t is not None and math.isfinite(float(t))
+
+
+#: criteria by name (the ``[bisect] criterion`` of a sweep file)
+CRITERIA: dict[str, Callable[[dict], bool | None]] = {"transition": transitioned}
+
+
+@dataclass(frozen=True)
+class Bracket:
+    """Where a bisection stands.
+
+    Attributes:
+        status: "running", "converged" (high - low <= width), "below_range" (the lower end
+            is already above the threshold), "above_range" (the upper end is still below),
+            "non_monotone" (a value below the threshold lies above one that is above),
+            "failed" (a needed case gave no answer).
+        low, high: the bracket (largest value below, smallest above; None where unknown).
+        pending: the values to run next (empty unless running).
+    """
+
+    status: str
+    low: float | None
+    high: float | None
+    pending: tuple[float, ...] = ()
+
+
+def next_values(results: dict[float, bool | None], low: float, high: float,
+                width: float, log: bool = False) -> Bracket:
+    """The state of the bisection of [low, high] to ``width`` given ``results``
+    (value -> criterion answer, for every case that has finished). With ``log`` the
+    midpoints are geometric and ``width`` is relative: converged when high/low <= 1 + width
+    (a threshold known to the same relative accuracy over decades)."""
+    ends = [v for v in (low, high) if v not in results]
+    if ends:
+        return Bracket("running", None, None, tuple(ends))
+    if results[low] is None or results[high] is None:
+        return Bracket("failed", None, None)
+    if results[low]:
+        return Bracket("below_range", None, low)
+    if not results[high]:
+        return Bracket("above_range", high, None)
+    below = [v for v, r in results.items() if r is False]
+    above = [v for v, r in results.items() if r is True]
+    lo, hi = max(below), min(above)
+    if lo > hi:
+        return Bracket("non_monotone", lo, hi)
+    inside = {v: r for v, r in results.items() if lo < v < hi}
+    if any(r is None for r in inside.values()):
+        return Bracket("failed", lo, hi)
+    if _span(lo, hi, log) <= _span_limit(width, log):
+        return Bracket("converged", lo, hi)
+    return Bracket("running", lo, hi, (math.sqrt(lo * hi) if log else 0.5 * (lo + hi),))
+
+
+def _span(lo: float, hi: float, log: bool) -> float:
+    return math.log(hi / lo) if log else hi - lo
+
+
+def _span_limit(width: float, log: bool) -> float:
+    return (math.log1p(width) if log else width) * (1 + 1e-9)
+
+
+def max_cases(low: float, high: float, width: float, log: bool = False) -> int:
+    """Cases one bisection needs at most: both ends and as many halvings of the bracket as
+    bring it to ``width``."""
+    n, span = 2, _span(low, high, log)
+    while span > _span_limit(width, log):
+        span *= 0.5
+        n += 1
+    return n
