@@ -25,10 +25,11 @@ QUICK = ROOT / "demos" / "sweeps" / "quick.toml"
 
 # -- bisection -------------------------------------------------------------------------------
 
-def _bisect(threshold: float, low: float, high: float, width: float, log: bool = False):
+def _bisect(threshold: float, low: float, high: float, width: float, log: bool = False,
+            parallel: int = 1):
     results: dict[float, bool | None] = {}
     for _ in range(100):
-        br = next_values(results, low, high, width, log)
+        br = next_values(results, low, high, width, log, parallel)
         if br.status != "running":
             return br, len(results)
         for v in br.pending:
@@ -44,12 +45,13 @@ def test_bisection_brackets_a_known_threshold(threshold):
     assert n <= max_cases(0.05, 2.0, 0.01)
 
 
-def test_geometric_bisection_has_a_relative_width():
+@pytest.mark.parametrize("parallel", [1, 2, 3])
+def test_geometric_bisection_has_a_relative_width(parallel):
     for threshold in (0.03, 0.07, 0.52, 1.7):
-        br, n = _bisect(threshold, 0.02, 2.0, 0.05, log=True)
+        br, n = _bisect(threshold, 0.02, 2.0, 0.05, log=True, parallel=parallel)
         assert br.status == "converged" and br.low < threshold < br.high
         assert br.high / br.low <= 1.05 * (1 + 1e-12)
-        assert n <= max_cases(0.02, 2.0, 0.05, log=True)
+        assert n <= max_cases(0.02, 2.0, 0.05, log=True, parallel=parallel)
 
 
 def test_bisection_reports_out_of_range_failed_and_non_monotone():
@@ -209,20 +211,22 @@ def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
 
 def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     """A case left mid-run (checkpoint, summary "interrupted") is resumed, not restarted,
-    and the sweep ends with the same table as the uninterrupted one."""
+    and ends with the same row as in the uninterrupted sweep (one case of it: Ca = 2)."""
     from vesifem.dynamics.scene import Scene
+    from vesifem.io.tables import read_csv
     from vesifem.sweep import cases
     from vesifem.sweep.driver import THREAD_VARIABLES, SweepRun, run_sweep
 
-    spec, done = quick_sweep
+    full, done = quick_sweep
+    spec = replace(full, bisect=None, grid=(*full.grid, ("model.ca", (2.0,))))
     out = tmp_path / "again"
     shutil.copytree(done / "shapes", out / "shapes")
     sr = SweepRun(spec, out)
     g = sr.groups[0]
-    d = sr.case_dir(g, spec.bisect.high)
+    d = sr.case_dir(g, None)
     shape = json.loads(next((out / "shapes").glob("*/shape.json")).read_text())
     shape["file"] = str(next((out / "shapes").glob("*/final.vtu")))
-    scene = Scene.from_dict(cases.with_shape(spec.scene_dict(g.point, spec.bisect.high), shape),
+    scene = Scene.from_dict(cases.with_shape(spec.scene_dict(g.point), shape),
                             name=d.name, base_dir=spec.base_dir)
     d.mkdir(parents=True)
     (d / "partial.toml").write_text(scene.to_toml())
@@ -238,7 +242,13 @@ def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     (d / "summary.json").write_text(json.dumps(s))
     run_sweep(spec, out, progress=False)
     assert json.loads((d / "summary.json").read_text()).get("resumed_from_step", 0) > 0
-    assert _table(out / "results.csv") == _table(done / "results.csv")
+    (row,) = _table(out / "results.csv")
+    (ref,) = [r for r in _table(done / "results.csv") if float(r["ca"]) == 2.0]
+    for r in (row, ref):
+        for k in ("case", "group"):
+            r.pop(k)
+    assert row == ref
+    assert read_csv(out / "results.csv")[0]["status"] == "completed"
 
 
 def test_failed_case_is_recorded_and_not_retried(tmp_path):

@@ -46,11 +46,13 @@ class Bracket:
 
 
 def next_values(results: dict[float, bool | None], low: float, high: float,
-                width: float, log: bool = False) -> Bracket:
+                width: float, log: bool = False, parallel: int = 1) -> Bracket:
     """The state of the bisection of [low, high] to ``width`` given ``results``
     (value -> criterion answer, for every case that has finished). With ``log`` the
     midpoints are geometric and ``width`` is relative: converged when high/low <= 1 + width
-    (a threshold known to the same relative accuracy over decades)."""
+    (a threshold known to the same relative accuracy over decades). ``parallel`` > 1 runs
+    that many values per round, dividing the bracket into ``parallel + 1`` equal parts (for
+    idle workers: each round shrinks it (parallel + 1)-fold instead of 2-fold)."""
     ends = [v for v in (low, high) if v not in results]
     if ends:
         return Bracket("running", None, None, tuple(ends))
@@ -70,7 +72,11 @@ def next_values(results: dict[float, bool | None], low: float, high: float,
         return Bracket("failed", lo, hi)
     if _span(lo, hi, log) <= _span_limit(width, log):
         return Bracket("converged", lo, hi)
-    return Bracket("running", lo, hi, (math.sqrt(lo * hi) if log else 0.5 * (lo + hi),))
+    k = max(1, int(parallel))
+    fr = [i / (k + 1) for i in range(1, k + 1)]
+    mids = tuple(lo * (hi / lo) ** f for f in fr) if log else tuple(lo + (hi - lo) * f
+                                                                   for f in fr)
+    return Bracket("running", lo, hi, mids)
 
 
 def _span(lo: float, hi: float, log: bool) -> float:
@@ -81,11 +87,13 @@ def _span_limit(width: float, log: bool) -> float:
     return (math.log1p(width) if log else width) * (1 + 1e-9)
 
 
-def max_cases(low: float, high: float, width: float, log: bool = False) -> int:
-    """Cases one bisection needs at most: both ends and as many halvings of the bracket as
-    bring it to ``width``."""
+def max_cases(low: float, high: float, width: float, log: bool = False,
+              parallel: int = 1) -> int:
+    """Cases one bisection needs at most: both ends and ``parallel`` per round until the
+    bracket is as narrow as ``width``."""
+    k = max(1, int(parallel))
     n, span = 2, _span(low, high, log)
     while span > _span_limit(width, log):
-        span *= 0.5
-        n += 1
+        span /= k + 1
+        n += k
     return n

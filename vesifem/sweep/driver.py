@@ -83,18 +83,19 @@ class SweepRun:
         else:
             pending = self.bracket(group).pending
             group.chain.update(pending)
-            vals = [*b.also, *pending]
+            vals = [*pending, *b.also]  # the bisection's chain first: it is sequential
         return [v for v in vals if v not in group.submitted]
 
     def bracket(self, group: Group) -> Bracket:
         b = self.spec.bisect
         assert b is not None
         known = {v: r for v, r in group.results.items() if v in group.chain}
-        return next_values(known, b.low, b.high, b.width, b.log)
+        return next_values(known, b.low, b.high, b.width, b.log, b.parallel)
 
     def expected_total(self) -> int:
         b = self.spec.bisect
-        per = 1 if b is None else max_cases(b.low, b.high, b.width, b.log) + len(b.also)
+        per = 1 if b is None else max_cases(b.low, b.high, b.width, b.log, b.parallel) + \
+            len(b.also)
         return per * len(self.groups)
 
     # -- results ----------------------------------------------------------------------------
@@ -160,7 +161,7 @@ def client_for(spec: SweepSpec, scheduler: str | None = None) -> Iterator[Any]:
     with dask.config.set({"distributed.nanny.pre-spawn-environ": env,
                           "distributed.scheduler.allowed-failures": 1}):
         with LocalCluster(n_workers=spec.cluster.workers, threads_per_worker=1,
-                          processes=True, dashboard_address=None, env=env,
+                          processes=True, dashboard_address=":0", env=env,
                           silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client:
             yield client

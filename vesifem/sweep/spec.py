@@ -21,6 +21,8 @@ Example (demos/sweeps/quick.toml)::
     high = 2.0                  # expected to transition
     width = 0.05                # stop when the bracket is this narrow
     also = [1.0, 1.5]           # extra values run at every grid point (for the t_tr fits)
+    log = false                 # true: geometric midpoints, width relative (high/low - 1)
+    parallel = 1                # values per round (idle workers: a (parallel+1)-section)
 
     [relax]                     # shared relaxed initial shapes (omit: each case relaxes
     energy_rate = 1e-3          # itself as its scene says); |dE/dt|/E below this stops
@@ -66,6 +68,7 @@ class BisectSpec:
     also: tuple[float, ...] = ()
     criterion: str = "transition"
     log: bool = False
+    parallel: int = 1
 
 
 @dataclass(frozen=True)
@@ -198,6 +201,8 @@ class SweepSpec:
                                  f"{b.criterion!r}")
             if not (math.isfinite(b.low) and math.isfinite(b.high) and b.low < b.high):
                 raise SweepError(f"[bisect] need low < high, got {b.low}, {b.high}")
+            if b.parallel < 1:
+                raise SweepError(f"[bisect] parallel must be >= 1, got {b.parallel}")
             if b.log and not b.low > 0:
                 raise SweepError(f"[bisect] log = true needs low > 0, got {b.low}")
             span = b.high / b.low - 1 if b.log else b.high - b.low
