@@ -41,6 +41,11 @@ def test_run_plot_and_resume(tmp_path):
     assert "completed" in r.stdout and (out / "diagnostics.csv").exists()
     r = cli("plot", str(out))
     assert r.returncode == 0 and (out / "beta.png").exists()
+    r = cli("plot", str(out), "--snapshots", "0,0.04")
+    assert r.returncode == 0, r.stderr
+    assert (out / "snapshots.png").read_bytes()[:4] == b"\x89PNG"
+    r = cli("plot", str(out), "--snapshots", "0,x")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     r = cli("run", "--resume", str(out), "--quiet")  # already at the end: nothing to do
     assert r.returncode == 0, r.stderr
 

@@ -80,3 +80,26 @@ def test_gmsh_bad_input():
         gmsh_ellipsoid([1.0, 1.0, 1.0], 0.0)
     with pytest.raises(ValueError, match="order"):
         gmsh_ellipsoid([1.0, 1.0, 1.0], 0.2, order=3)
+
+
+def test_plane_section_of_a_sphere_is_a_closed_circle():
+    """Through the centre of an icosphere (vertices on the unit sphere) every cut point lies
+    on an edge chord: between cos(θ_max/2) and 1 from the centre (θ_max the largest edge's
+    angle), and every point is shared by two segments (a closed curve)."""
+    import numpy as np
+
+    from vesifem.geometry import icosphere
+    from vesifem.geometry.sections import plane_section
+
+    m = icosphere(3)
+    P, tri = np.asarray(m.points), np.asarray(m.corners)
+    normal = np.array([0.3, 1.0, -0.2])
+    seg = plane_section(P, tri, np.zeros(3), normal)
+    r = np.linalg.norm(seg.reshape(-1, 3), axis=1)
+    e = P[tri] - P[np.roll(tri, 1, axis=1)]
+    theta = 2 * np.arcsin(np.linalg.norm(e, axis=2).max() / 2)
+    assert r.max() <= 1 + 1e-12 and r.min() >= np.cos(theta / 2) - 1e-12
+    assert np.abs(seg.reshape(-1, 3) @ normal).max() < 1e-12
+    ends = np.round(seg.reshape(-1, 3), 10)
+    _, counts = np.unique(ends, axis=0, return_counts=True)
+    assert (counts == 2).all()

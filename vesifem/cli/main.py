@@ -76,15 +76,33 @@ def _run(args) -> int:
 def _plot(args) -> int:
     from vesifem.dynamics.run import read_diagnostics
     from vesifem.dynamics.scene import Scene
-    from vesifem.io.plots import plot_diagnostics
+    from vesifem.io.plots import plot_diagnostics, plot_snapshots
 
     out = Path(args.dir)
     if not (out / "diagnostics.csv").is_file():
         print(f"vesifem: {out} is not a run directory (no diagnostics.csv)", file=sys.stderr)
         return 2
+    times = None
+    if args.snapshots is not None:
+        try:
+            times = [float(x) for x in args.snapshots.split(",") if x.strip()]
+        except ValueError:
+            print(f"vesifem: --snapshots wants comma-separated times, got {args.snapshots!r}",
+                  file=sys.stderr)
+            return 2
+        if not times:
+            print("vesifem: --snapshots needs at least one time", file=sys.stderr)
+            return 2
     diag = read_diagnostics(out / "diagnostics.csv")
     label = Scene.from_toml(out / "scene.toml").time_label if (out / "scene.toml").exists() \
         else "t"
+    if times is not None:
+        try:
+            print(plot_snapshots(out, times, time_label=label))
+        except FileNotFoundError as exc:
+            print(f"vesifem: {exc}", file=sys.stderr)
+            return 2
+        return 0
     for p in plot_diagnostics(diag, out, label):
         print(p)
     return 0
@@ -163,6 +181,8 @@ def main(argv=None) -> int:
     r.add_argument("--quiet", action="store_true", help="no progress output")
     p = sub.add_parser("plot", help="(re)make the PNG plots of a run directory")
     p.add_argument("dir")
+    p.add_argument("--snapshots", help="comma-separated times: cross-sections of the shape "
+                   "in the Z-Y, X-Z and X-Y planes at those times (snapshots.png)")
     d = sub.add_parser("demo", help="run the default demo scene (demos/scenes/demo.toml)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--quiet", action="store_true")

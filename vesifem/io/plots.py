@@ -32,3 +32,72 @@ def plot_diagnostics(diag: dict, out, time_label: str = "t") -> list[Path]:
         plt.close(fig)
         written.append(p)
     return written
+
+
+#: the three planes of the paper's snapshots: (name, normal axis, horizontal, vertical axis)
+SECTION_PLANES = (("Z-Y", 0, 2, 1), ("X-Z", 1, 0, 2), ("X-Y", 2, 0, 1))
+
+
+def frames_at(run_dir, times: list[float]) -> list[tuple[float, Path]]:
+    """(frame time, frame path) of the run's VTU frame nearest to each requested time
+    (reported units), from ``vesicle.vtu.series``.
+
+    Raises:
+        FileNotFoundError: the run wrote no frames (``[output] vtu = false``).
+    """
+    import json
+
+    run_dir = Path(run_dir)
+    series = run_dir / "vesicle.vtu.series"
+    if not series.is_file():
+        raise FileNotFoundError(f"{run_dir} has no frames (vesicle.vtu.series): the run needs "
+                                "[output] vtu = true")
+    files = json.loads(series.read_text())["files"]
+    ft = np.array([f["time"] for f in files], float)
+    return [(float(ft[i]), run_dir / files[i]["name"])
+            for i in (int(np.argmin(np.abs(ft - t))) for t in times)]
+
+
+def plot_snapshots(run_dir, times: list[float], out=None, time_label: str = "t") -> Path:
+    """Cross-sections of the shape through its centroid in the Z–Y, X–Z and X–Y planes (rows)
+    at the frames nearest to ``times`` (columns), as in the paper's Figs. 2 and 5; the wall
+    y = 0 is drawn where it is in view. Returns the PNG path (``out`` or RUN/snapshots.png)."""
+    import matplotlib as mpl
+
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from vesifem.geometry import measures
+    from vesifem.geometry.sections import plane_section
+    from vesifem.io import read_mesh
+
+    run_dir = Path(run_dir)
+    picked = frames_at(run_dir, times)
+    fig, axes = plt.subplots(3, len(picked), figsize=(2.2 * len(picked), 6.6), squeeze=False)
+    names = "XYZ"
+    for col, (t, path) in enumerate(picked):
+        mesh, _ = read_mesh(path)
+        P, tri = np.asarray(mesh.points), np.asarray(mesh.corners)
+        c = measures(P, tri).centroid
+        for row, (name, axis, h, v) in enumerate(SECTION_PLANES):
+            ax = axes[row, col]
+            normal = np.eye(3)[axis]
+            seg = plane_section(P, tri, c, normal)[:, :, [h, v]]
+            ax.add_collection(LineCollection(list(seg), colors="k", linewidths=1.0))
+            ax.set_xlim(c[h] - 2.0, c[h] + 2.0)
+            ax.set_ylim(c[v] - 2.0, c[v] + 2.0)
+            if v == 1:
+                ax.axhline(0.0, color="0.5", lw=2)
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=6)
+            if row == 0:
+                ax.set_title(f"{time_label} = {t:g}", fontsize=8)
+            if col == 0:
+                ax.set_ylabel(f"{name}: {names[v]}", fontsize=8)
+            ax.set_xlabel(names[h], fontsize=7)
+    fig.tight_layout()
+    path = Path(out) if out is not None else run_dir / "snapshots.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -195,6 +195,26 @@ def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict],
     return out, fits
 
 
+def volume_fits(rows: list[dict]) -> list[dict]:
+    """Per (Ca, wall) with >= 4 transitioning reduced volumes: the fit
+    t_tr = A/√(v - v_c) + t∞ (the paper's Fig. 3b, at Ca = 0.5 there)."""
+    groups: dict[tuple, list[tuple[float, float]]] = {}
+    for r in rows:
+        if r["status"] == "completed" and math.isfinite(_num(r["t_tr"])):
+            groups.setdefault((_num(r["ca"]), r.get("wall", "true") == "true"), []).append(
+                (_num(r["reduced_volume"]), _num(r["t_tr"])))
+    out = []
+    for (ca, wall), pts in sorted(groups.items()):
+        pts = sorted(set(pts))
+        if len({v for v, _ in pts}) < 4:
+            continue
+        v, t = map(np.array, zip(*pts, strict=True))
+        f = fit_saddle_node(v, t, free_exponent=False)
+        out.append(dict(ca=ca, wall=wall, v_c=f.ca_c, v_c_low=f.ca_c_low, v_c_high=f.ca_c_high,
+                        amplitude=f.amplitude, t_inf=f.t_inf, n=f.n, rms=f.rms))
+    return out
+
+
 # -- figures ---------------------------------------------------------------------------------
 
 def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
@@ -284,8 +304,35 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
     fig.savefig(written[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
 
+    written += _volume_plot(rows, out, plt)
     written += _lift_plots(rows, sweep_dir, out, plt)
     return written
+
+
+def _volume_plot(rows, out: Path, plt) -> list[Path]:
+    """t_tr against v at each Ca that has a volume fit (Fig. 3b)."""
+    fits = volume_fits(rows)
+    if not fits:
+        return []
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for f in fits:
+        pts = sorted((_num(r["reduced_volume"]), _num(r["t_tr"])) for r in rows
+                     if r["status"] == "completed" and _num(r["ca"]) == f["ca"]
+                     and (r.get("wall", "true") == "true") == f["wall"]
+                     and math.isfinite(_num(r["t_tr"])))
+        v, t = map(np.array, zip(*pts, strict=True))
+        line = ax.plot(v, t, "o", label=f"Ca = {f['ca']:g}{'' if f['wall'] else ' (free)'}")[0]
+        vv = np.linspace(f["v_c"] + 1e-3 * (v.max() - f["v_c"]), v.max(), 200)
+        ax.plot(vv, f["amplitude"] / np.sqrt(vv - f["v_c"]) + f["t_inf"], "-",
+                color=line.get_color())
+    ax.set_xlabel("reduced volume v")
+    ax.set_ylabel(r"$\dot\gamma t_{tr}$")
+    ax.set_title(r"transition time vs v, fits $A/\sqrt{v - v_c} + t_\infty$ (Fig. 3b)")
+    ax.legend(fontsize=7)
+    path = out / "ttr_vs_v.png"
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return [path]
 
 
 def _lift_plots(rows, sweep_dir: Path, out: Path, plt) -> list[Path]:
@@ -356,7 +403,8 @@ def analyze(sweep_dir: Path, out: Path | None = None) -> list[Path]:
     out = out or sweep_dir / "analysis"
     out.mkdir(parents=True, exist_ok=True)
     table, fits = threshold_table(rows, brackets)
-    written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits)]
+    written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits),
+               _write(out / "ttr_vs_v.csv", volume_fits(rows))]
     (out / "comparison.md").write_text(comparison_markdown(table))
     written.append(out / "comparison.md")
     written += _plots(rows, table, fits, sweep_dir, out)
