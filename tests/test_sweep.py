@@ -124,6 +124,17 @@ def test_sweep_file_expands_points_and_axes(tmp_path):
     s2 = SweepSpec.from_toml(p, {"model.ca": 2.0, "shape.level": 3})  # --set: axis, base
     assert [pt["model.ca"] for pt in s2.points()] == [2.0, 2.0]
     assert s2.scene(s2.points()[0]).shape.level == 3
+    with pytest.raises(SweepError, match="no \\[bisect\\]"):
+        SweepSpec.from_toml(p, {"bisect.low": 0.1})
+    q = SweepSpec.from_toml(QUICK, {"bisect.low": 0.1, "cluster.workers": 1})
+    assert q.bisect.low == 0.1 and q.cluster.workers == 1
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "demos" / "sweeps").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_shipped_sweep_files_are_valid(path):
+    spec = SweepSpec.from_toml(path)  # builds and validates every case's scene
+    assert spec.points()
 
 
 @pytest.mark.parametrize("text, message", [

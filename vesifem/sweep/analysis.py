@@ -349,9 +349,12 @@ def _lift_plots(rows, sweep_dir: Path, out: Path, plt) -> list[Path]:
         if diag["t"].size < 3:
             continue
         any_ = True
-        lab = f"v={_key(r)[0]:g} Ca={float(r['ca']):.3g}"
-        a1.plot(diag["t"], diag["height"], lw=0.8, label=lab)
-        a2.plot(diag["height"][1:], diag["lift_velocity"][1:], lw=0.8)
+        kind = r.get("kind", "")
+        lab = f"v={_key(r)[0]:g} Ca={float(r['ca']):.3g}" + (f" {kind}" if kind else "")
+        ls = "--" if kind == "oblate" else "-"  # the paper: oblate dashed, prolate solid
+        line = a1.plot(diag["t"], diag["height"], ls, lw=0.8, label=lab)[0]
+        a2.plot(diag["height"][1:], diag["lift_velocity"][1:], ls, lw=0.8,
+                color=line.get_color())
     if not any_:
         plt.close(fig)
         return []

@@ -115,7 +115,7 @@ class SweepSpec:
     def from_toml(cls, path, base_overrides: dict[str, Any] | None = None) -> SweepSpec:
         """Read a sweep file; ``base_overrides`` ({"section.key": value}, the command line's
         ``--set``) change its base scene, or, for a key that is a [grid] axis, replace that
-        axis's values."""
+        axis's values, or set a key of its [bisect], [relax] or [cluster]."""
         path = Path(path)
         try:
             with open(path, "rb") as f:
@@ -129,7 +129,11 @@ class SweepSpec:
             if not dot:
                 raise SweepError(f"--set {key}: expected section.key=value")
             grid = d.get("grid", {})
-            if key in grid or field in grid.get(sec, {}):  # an axis: these values only
+            if sec in ("bisect", "relax", "cluster"):
+                if not isinstance(d.get(sec), dict):
+                    raise SweepError(f"--set {key}: the sweep has no [{sec}] section")
+                d[sec][field] = value
+            elif key in grid or field in grid.get(sec, {}):  # an axis: these values only
                 values = value if isinstance(value, list) else [value]
                 if key in grid:
                     grid[key] = values
