@@ -33,7 +33,8 @@ from vesifem.dynamics.prepare import RELAX_AREA_RELAXATION, RELAX_METHOD
 logger = logging.getLogger(__name__)
 
 #: columns of a sweep's results.csv after the parameters
-ROW_COLUMNS = ["case", "group", "status", "reason", "t_tr", "beta", "theta", "taylor_dxy",
+ROW_COLUMNS = ["case", "group", "reduced_volume", "kind", "wall", "height", "ca",
+               "perturbation", "level", "status", "reason", "t_tr", "beta", "theta", "taylor_dxy",
                "height", "lift_velocity", "reduced_volume_final", "t_final", "horizon",
                "seconds", "nodes", "integrator", "operator", "dt", "tol", "energy_8pi",
                "relax_converged"]
@@ -124,9 +125,7 @@ def run_case(case_dir: str, scene: dict, shape: dict | None = None,
             record_failure(out, "shape", shape["reason"])
         res = previous_outcome(out) or {}
     else:
-        if shape is not None:
-            scene = with_shape(scene, shape)
-        res = _run_dir(out, scene, base_dir)
+        res = _run_dir(out, scene if shape is None else with_shape(scene, shape), base_dir)
     row = case_row(out, scene)
     row["status"], row["reason"] = res["status"], res["reason"]
     if shape is not None:
@@ -192,10 +191,14 @@ def failure_row(out: Path, scene: dict, reason: str, message: str) -> dict:
 
 
 def case_row(out: Path, scene: dict) -> dict[str, Any]:
-    """The measured part of a results row, from a run directory (NaN where absent)."""
+    """A results row from a run directory and the case's scene (as given: before a shared
+    shape replaces its initial shape; NaN where absent)."""
     nan = math.nan
-    t = scene["time"]
+    t, sh, m = scene["time"], scene["shape"], scene["model"]
     row: dict[str, Any] = {c: nan for c in ROW_COLUMNS}
+    row.update(reduced_volume=sh["reduced_volume"], kind=sh["kind"], wall=m["wall"],
+               height=m["height"] if m["wall"] else nan, ca=m["ca"],
+               perturbation=sh["perturbation"], level=sh["level"])
     row.update(case=out.name, status="", reason="", integrator=t["integrator"],
                operator=scene["model"]["operator"], dt=t["dt"],
                tol=t["tol"] if t["adaptive"] else nan, horizon=t["end"],
