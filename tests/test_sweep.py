@@ -301,3 +301,32 @@ def test_analyze_writes_the_threshold_table_and_figures(quick_sweep, tmp_path):
     # there) and its interval is finite
     assert float(fit["ca_c"]) < float(bis["ca_c_high"])
     assert math.isfinite(float(fit["ca_c_low"]))
+
+
+def test_bisection_rounds_do_not_depend_on_the_order_results_arrive(tmp_path):
+    """A restarted sweep gets its finished cases back in any order: the rounds of a parallel
+    bisection must be the same whatever the order (a round starts when the last one ends)."""
+    from vesifem.sweep.driver import SweepRun
+
+    spec = SweepSpec.from_toml(QUICK, {"bisect.parallel": 2, "bisect.width": 0.05})
+    chains = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        sr = SweepRun(spec, tmp_path / f"s{seed}")
+        g = sr.groups[0]
+        running: list = []
+
+        def submit(sr=sr, g=g, running=running):
+            for v in sr.take_next(g):
+                g.submitted.add(v)
+                running.append(v)
+
+        submit()
+        while running:
+            v = running.pop(int(rng.integers(len(running))))
+            g.results[v] = v > 0.3
+            submit()
+        chains.append(sorted(g.chain))
+        br = sr.bracket(g)
+        assert br.status == "converged" and br.low < 0.3 < br.high
+    assert all(c == chains[0] for c in chains)

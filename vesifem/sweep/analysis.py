@@ -408,7 +408,12 @@ def analyze(sweep_dir: Path, out: Path | None = None) -> list[Path]:
     table, fits = threshold_table(rows, brackets)
     written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits),
                _write(out / "ttr_vs_v.csv", volume_fits(rows))]
-    (out / "comparison.md").write_text(comparison_markdown(table))
+    seconds = sum(_num(r.get("seconds")) for r in rows if math.isfinite(_num(r.get("seconds"))))
+    done = sum(r["status"] == "completed" for r in rows)
+    (out / "comparison.md").write_text(
+        comparison_markdown(table) + f"\n{len(rows)} cases ({done} completed), "
+        f"{seconds / 3600:.2f} worker-hours of run time (wall seconds of each case's last "
+        "process, one thread per worker).\n")
     written.append(out / "comparison.md")
     written += _plots(rows, table, fits, sweep_dir, out)
     return [p for p in written if p.exists()]

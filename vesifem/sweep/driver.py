@@ -76,10 +76,14 @@ class SweepRun:
     def take_next(self, group: Group) -> list[float | None]:
         """Values of the group to submit now (not submitted before); the bisection's next
         values join its chain. The bracket uses the chain only (ends and midpoints, not the
-        ``also`` values), so that a restarted sweep bisects through the same values."""
+        ``also`` values), and a round starts only when the previous one has finished, so that
+        a restarted sweep, whose finished cases come back in any order, bisects through the
+        same values."""
         b = self.spec.bisect
         if b is None:
             vals: list[float | None] = [None]
+        elif any(v not in group.results for v in group.chain):
+            vals = list(b.also)  # a round is still running: the next waits for all of it
         else:
             pending = self.bracket(group).pending
             group.chain.update(pending)
