@@ -161,12 +161,21 @@ def load_results(sweep_dir: Path) -> tuple[list[dict], list[dict], dict]:
     return rows, brackets, spec
 
 
-def _key(row: dict) -> tuple[float, bool]:
-    return (round(_num(row.get("reduced_volume")), 6), row.get("wall", "true") == "true")
+def _key(row: dict) -> tuple[float, bool, str]:
+    """(v, wall, the sweep's group: its grid point) of a results row."""
+    return (round(_num(row.get("reduced_volume")), 6), row.get("wall", "true") == "true",
+            row.get("group", ""))
+
+
+def _label(key: tuple, keys) -> str:
+    """A legend label: v and wall/free, and the grid point where v and wall do not tell."""
+    same = sum(k[:2] == key[:2] for k in keys) > 1
+    return f"v = {key[0]:g}{'' if key[1] else ' (free)'}" + (f" [{key[2]}]" if same else "")
 
 
 def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict], list[dict]]:
-    """Per (v, wall) group: the Ca_c rows of ca_c.csv (fit and bisection) and the fit rows."""
+    """Per group (grid point): the Ca_c rows of ca_c.csv (fit and bisection) and the fit
+    rows."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault(_key(r), []).append(r)
@@ -175,7 +184,7 @@ def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict],
         rs = groups[key]
         done = [r for r in rs if r["status"] == "completed"]
         first = rs[0]
-        common = dict(v=key[0], wall=key[1], nodes=first.get("nodes", ""),
+        common = dict(v=key[0], wall=key[1], group=key[2], nodes=first.get("nodes", ""),
                       dt_or_tol=first["tol"] if first.get("tol") else first.get("dt"),
                       horizon=first.get("horizon", ""))
         tr = [(float(r["ca"]), float(r["t_tr"])) for r in done if math.isfinite(_num(r["t_tr"]))]
@@ -185,9 +194,9 @@ def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict],
             out.append(dict(common, ca_c=f.ca_c, ca_c_low=f.ca_c_low, ca_c_high=f.ca_c_high,
                             method=f"fit t_tr = A/sqrt(Ca - Ca_c) + t_inf ({f.n} cases, "
                                    "95% profile interval)"))
-            fits.append(dict(v=key[0], wall=key[1], **asdict(f)))
+            fits.append(dict(v=key[0], wall=key[1], group=key[2], **asdict(f)))
         for b in brackets:
-            if _key(b) == key:
+            if b.get("group") == key[2]:
                 out.append(dict(common, ca_c=math.nan, ca_c_low=_num(b["low"]),
                                 ca_c_high=_num(b["high"]),
                                 method=f"bisection ({b['status']}; no transition by the "
@@ -224,7 +233,7 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    fitd = {(f["v"], f["wall"]): f for f in fits}
+    fitd = {(f["v"], f["wall"], f["group"]): f for f in fits}
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault(_key(r), []).append(r)
@@ -236,11 +245,10 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
         if not pts:
             continue
         ca, t = map(np.array, zip(*pts, strict=True))
-        line = ax.plot(ca, t, "o" if key[1] else "s", label=f"v = {key[0]:g}"
-                       f"{'' if key[1] else ' (free)'}")[0]
+        line = ax.plot(ca, t, "o" if key[1] else "s", label=_label(key, groups))[0]
         f = fitd.get(key)
         if f is not None:
-            c = np.linspace(f["ca_c"] + 1e-3 * (ca.max() - f["ca_c"]), ca.max(), 200)
+            c = f["ca_c"] + np.geomspace(1e-3, 1.0, 200) * (ca.max() - f["ca_c"])
             ax.plot(c, f["amplitude"] / np.sqrt(c - f["ca_c"]) + f["t_inf"],
                     "-" if key[1] else "--", color=line.get_color())
     ax.set_xscale("log")
@@ -294,7 +302,7 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
         ca = np.array([float(r["ca"]) for r in rs])
         o = np.argsort(ca)
         ax.plot(ca[o] / f["ca_c"], beta[o] / np.nanmax(beta), "o-" if key[1] else "s--",
-                label=f"v = {key[0]:g}{'' if key[1] else ' (free)'}")
+                label=_label(key, groups))
     ax.set_xscale("log")
     ax.set_xlabel(r"Ca / Ca$_c$")
     ax.set_ylabel(r"$\beta / \beta_{max}$ at the horizon")
@@ -322,7 +330,7 @@ def _volume_plot(rows, out: Path, plt) -> list[Path]:
                      and math.isfinite(_num(r["t_tr"])))
         v, t = map(np.array, zip(*pts, strict=True))
         line = ax.plot(v, t, "o", label=f"Ca = {f['ca']:g}{'' if f['wall'] else ' (free)'}")[0]
-        vv = np.linspace(f["v_c"] + 1e-3 * (v.max() - f["v_c"]), v.max(), 200)
+        vv = f["v_c"] + np.geomspace(1e-3, 1.0, 200) * (v.max() - f["v_c"])
         ax.plot(vv, f["amplitude"] / np.sqrt(vv - f["v_c"]) + f["t_inf"], "-",
                 color=line.get_color())
     ax.set_xlabel("reduced volume v")
@@ -380,12 +388,12 @@ def _write(path: Path, rows: list[dict]) -> Path:
 def comparison_markdown(table: list[dict]) -> str:
     """A Markdown table of Ca_c beside the paper's values."""
     lines = ["| v | wall | Ca_c (fit, 95 % interval) | bisection bracket | paper | nodes | "
-             "horizon |", "|---|---|---|---|---|---|---|"]
-    keys = sorted({(t["v"], t["wall"]) for t in table})
+             "tol or dt | horizon | grid point |", "|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(t["v"], t["wall"], t["group"]) for t in table})
     for k in keys:
-        fit = next((t for t in table if (t["v"], t["wall"]) == k
+        fit = next((t for t in table if (t["v"], t["wall"], t["group"]) == k
                     and t["method"].startswith("fit")), None)
-        bis = next((t for t in table if (t["v"], t["wall"]) == k
+        bis = next((t for t in table if (t["v"], t["wall"], t["group"]) == k
                     and t["method"].startswith("bisection")), None)
         f = "–" if fit is None else \
             f"{fit['ca_c']:.3f} [{fit['ca_c_low']:.3f}, {fit['ca_c_high']:.3f}]"
@@ -394,7 +402,8 @@ def comparison_markdown(table: list[dict]) -> str:
         first = fit if fit is not None else bis
         assert first is not None
         lines.append(f"| {k[0]:g} | {'yes' if k[1] else 'no'} | {f} | {b} | "
-                     f"{'–' if p is None else p} | {first['nodes']} | {first['horizon']} |")
+                     f"{'–' if p is None else p} | {first['nodes']} | {first['dt_or_tol']} | "
+                     f"{first['horizon']} | {k[2]} |")
     return "\n".join(lines) + "\n"
 
 
