@@ -330,3 +330,24 @@ def test_bisection_rounds_do_not_depend_on_the_order_results_arrive(tmp_path):
         br = sr.bracket(g)
         assert br.status == "converged" and br.low < 0.3 < br.high
     assert all(c == chains[0] for c in chains)
+
+
+def test_sweep_on_an_existing_scheduler(quick_sweep, tmp_path):
+    """--scheduler ADDRESS: the cases go to a cluster the user started (here a LocalCluster
+    of one worker); the finished case is read back from the directory it is copied to."""
+    from distributed import LocalCluster
+
+    from vesifem.io.tables import read_csv
+    from vesifem.sweep.driver import run_sweep
+
+    full, done = quick_sweep
+    spec = replace(full, bisect=None, grid=(*full.grid, ("model.ca", (4.0,))))
+    out = tmp_path / "ext"
+    shutil.copytree(done / "shapes", out / "shapes")
+    (ref,) = [r for r in read_csv(done / "results.csv") if float(r["ca"]) == 4.0]
+    shutil.copytree(done / "cases" / ref["case"], out / "cases" / "reduced_volume=0.7_ca=4")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=":0") as cluster:
+        rows = run_sweep(spec, out, scheduler=cluster.scheduler_address, progress=False)
+    assert [r["status"] for r in rows] == ["completed"]
+    assert rows[0]["t_tr"] == float(ref["t_tr"])
