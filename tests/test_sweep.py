@@ -252,7 +252,9 @@ def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     s["status"] = "interrupted"
     (d / "summary.json").write_text(json.dumps(s))
     run_sweep(spec, out, progress=False)
-    assert json.loads((d / "summary.json").read_text()).get("resumed_from_step", 0) > 0
+    summ = json.loads((d / "summary.json").read_text())
+    assert summ.get("resumed_from_step", 0) > 0
+    assert summ["wall_seconds_total"] > summ["wall_seconds"]  # both processes counted
     (row,) = _table(out / "results.csv")
     (ref,) = [r for r in _table(done / "results.csv") if float(r["ca"]) == 2.0]
     for r in (row, ref):

@@ -11,7 +11,8 @@
   ``run(scene, out=DIR, resume=True)`` continues: the result is bitwise identical to an
   uninterrupted run, also when the resumed scene only moves the end time;
 * ``summary.json`` (scene, versions, provenance, status, fault, transition time t_tr where β
-  crosses 0, timings), ``final.vtu`` (the last shape, readable as ``[shape] kind = "file"``)
+  crosses 0, timings; ``wall_seconds`` of this process, ``wall_seconds_total`` of all the
+  processes of a resumed run), ``final.vtu`` (the last shape, readable as ``[shape] kind = "file"``)
   and PNG plots.
 
 Faults (:mod:`vesifem.dynamics.monitor`) stop the run with a :class:`SimulationError` naming
@@ -249,6 +250,7 @@ class _Run:
         self.last_dt = 0.0
         self.rejected = 0
         self.step_log: list = []  # (Attempt, β after it) of this process
+        self.earlier_seconds = 0.0  # wall time of the processes before a resume
         self.summary: dict = {"scene": scene.to_dict(), "versions": versions(),
                               "status": "running", "time_unit": scene.time_label,
                               "nodes": int(mesh.n_points)}
@@ -262,6 +264,7 @@ class _Run:
                 raise SceneError(f"no checkpoint to resume from in {self.out}")
             self.state, self.history = load_checkpoint(ckpt)
             self.summary["resumed_from_step"] = self.state.step
+            self.earlier_seconds = _earlier_seconds(self.out / "summary.json")
             logger.info("resuming at step %d (t = %g)", self.state.step,
                         self.state.t * plan.time_scale)
             self.plan = plan = schedule(scene, self.history.dt_next)
@@ -445,6 +448,7 @@ class _Run:
         s["steps"] = int(st.step) if st is not None else 0
         s["t_final"] = float(st.t * self.plan.time_scale) if st is not None else 0.0
         s["wall_seconds"] = time.perf_counter() - self.t_start
+        s["wall_seconds_total"] = self.earlier_seconds + s["wall_seconds"]
         s["timings_seconds"] = self.timing
         s["time_stepping"] = self._step_statistics(dts, rejected)
         if self.out is not None:
@@ -459,6 +463,15 @@ class _Run:
 
                 plot_diagnostics(diag, self.out, self.scene.time_label)
         return diag
+
+
+def _earlier_seconds(summary: Path) -> float:
+    """Wall seconds of the run's earlier processes (0 if unknown: killed before any summary)."""
+    try:
+        s = json.loads(summary.read_text())
+    except (OSError, ValueError):
+        return 0.0
+    return float(s.get("wall_seconds_total", s.get("wall_seconds", 0.0)))
 
 
 def check_resume(scene: Scene, out: Path) -> Scene:

@@ -421,8 +421,8 @@ def analyze(sweep_dir: Path, out: Path | None = None) -> list[Path]:
     done = sum(r["status"] == "completed" for r in rows)
     (out / "comparison.md").write_text(
         comparison_markdown(table) + f"\n{len(rows)} cases ({done} completed), "
-        f"{seconds / 3600:.2f} worker-hours of run time (wall seconds of each case's last "
-        "process, one thread per worker).\n")
+        f"{seconds / 3600:.2f} worker-hours of run time (wall seconds of every case, all its "
+        "processes, one thread per worker).\n")
     written.append(out / "comparison.md")
     written += _plots(rows, table, fits, sweep_dir, out)
     return [p for p in written if p.exists()]

@@ -208,7 +208,8 @@ def case_row(out: Path, scene: dict) -> dict[str, Any]:
         s = json.loads(summ.read_text())
         tt = s.get("transition_time")
         row.update(t_tr=nan if tt is None else float(tt), t_final=s.get("t_final", nan),
-                   seconds=s.get("wall_seconds", nan), nodes=s.get("nodes", nan))
+                   seconds=s.get("wall_seconds_total", s.get("wall_seconds", nan)),
+                   nodes=s.get("nodes", nan))
     if (out / "diagnostics.csv").exists():
         d = read_diagnostics(out / "diagnostics.csv")
         if d["t"].size:
