@@ -264,7 +264,7 @@ class _Run:
                 raise SceneError(f"no checkpoint to resume from in {self.out}")
             self.state, self.history = load_checkpoint(ckpt)
             self.summary["resumed_from_step"] = self.state.step
-            self.earlier_seconds = _earlier_seconds(self.out / "summary.json")
+            self.earlier_seconds = _earlier_seconds(ckpt.with_name("summary.json"))
             logger.info("resuming at step %d (t = %g)", self.state.step,
                         self.state.t * plan.time_scale)
             self.plan = plan = schedule(scene, self.history.dt_next)
