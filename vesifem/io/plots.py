@@ -76,8 +76,11 @@ def plot_snapshots(run_dir, times: list[float], out=None, time_label: str = "t")
     picked = frames_at(run_dir, times)
     fig, axes = plt.subplots(3, len(picked), figsize=(2.2 * len(picked), 6.6), squeeze=False)
     names = "XYZ"
-    for col, (t, path) in enumerate(picked):
-        mesh, _ = read_mesh(path)
+    shapes = [read_mesh(path)[0] for _, path in picked]
+    # one scale for every panel: the largest distance of a node from its centroid
+    half = 1.1 * max(float(np.linalg.norm(np.asarray(m.points) - measures(
+        np.asarray(m.points), np.asarray(m.corners)).centroid, axis=1).max()) for m in shapes)
+    for col, ((t, _), mesh) in enumerate(zip(picked, shapes, strict=True)):
         P, tri = np.asarray(mesh.points), np.asarray(mesh.corners)
         c = measures(P, tri).centroid
         for row, (name, axis, h, v) in enumerate(SECTION_PLANES):
@@ -85,8 +88,8 @@ def plot_snapshots(run_dir, times: list[float], out=None, time_label: str = "t")
             normal = np.eye(3)[axis]
             seg = plane_section(P, tri, c, normal)[:, :, [h, v]]
             ax.add_collection(LineCollection(list(seg), colors="k", linewidths=1.0))
-            ax.set_xlim(c[h] - 2.0, c[h] + 2.0)
-            ax.set_ylim(c[v] - 2.0, c[v] + 2.0)
+            ax.set_xlim(c[h] - half, c[h] + half)
+            ax.set_ylim(c[v] - half, c[v] + half)
             if v == 1:
                 ax.axhline(0.0, color="0.5", lw=2)
             ax.set_aspect("equal")

@@ -262,10 +262,10 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for wall, style in ((True, "-o"), (False, "--s")):
-        pts = sorted((t["v"], t["ca_c"], t["ca_c_low"], t["ca_c_high"]) for t in table
-                     if t["wall"] == wall and t["method"].startswith("fit"))
-        if pts:
-            v, c, lo, hi = (np.array(x, float) for x in zip(*pts, strict=True))
+        fpts = sorted((t["v"], t["ca_c"], t["ca_c_low"], t["ca_c_high"]) for t in table
+                      if t["wall"] == wall and t["method"].startswith("fit"))
+        if fpts:
+            v, c, lo, hi = (np.array(x, float) for x in zip(*fpts, strict=True))
             err = np.nan_to_num(np.array([c - lo, hi - c]), nan=0.0)
             ax.errorbar(v, c, yerr=err, fmt=style, ms=5, capsize=3, zorder=3,
                         label=f"Ca_c fit, 95 % ({'wall' if wall else 'free'})")
