@@ -77,6 +77,17 @@ class SceneError(ValueError):
     """An invalid scene (the message names the field)."""
 
 
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict:
+    """A TOML file as a dict; ``error`` with one line if it is missing or not TOML."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise error(f"{what} file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: invalid TOML ({exc})") from None
+
+
 @dataclass
 class ShapeSpec:
     kind: str = "oblate"
@@ -186,13 +197,7 @@ class Scene:
     @classmethod
     def from_toml(cls, path) -> Scene:
         path = Path(path)
-        try:
-            with open(path, "rb") as f:
-                d = tomllib.load(f)
-        except FileNotFoundError:
-            raise SceneError(f"scene file not found: {path}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SceneError(f"{path}: invalid TOML ({exc})") from None
+        d = read_toml(path, "scene", SceneError)
         return cls.from_dict(d, name=path.stem, base_dir=str(path.parent))
 
     def to_dict(self) -> dict:

@@ -20,6 +20,7 @@ every case of that (reduced volume, kind, mesh, operator).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -46,7 +47,7 @@ def relax_scene_dict(scene: dict, relax: dict) -> dict:
     """The relaxation run of a case's scene (a dict of sections): Ca = 0, free space, the
     relaxation integrator, area and volume restored after every step, no perturbation, stop
     on the energy rate."""
-    d = json.loads(json.dumps(scene))
+    d = copy.deepcopy(scene)
     d["name"] = "relax"
     d["shape"].update(relax_time=0.0, perturbation=0.0)
     d["model"].update(ca=0.0, wall=False, area_correction=True, volume_correction=True,
@@ -101,7 +102,7 @@ def relax_shape(shape_dir: str, relax_scene: dict, base_dir: str = ".") -> dict:
 
 def with_shape(scene: dict, shape: dict) -> dict:
     """A case's scene started from a relaxed shape file (its perturbation is applied to it)."""
-    d = json.loads(json.dumps(scene))
+    d = copy.deepcopy(scene)
     d["shape"].update(kind="file", file=shape["file"], relax_time=0.0)
     return d
 

@@ -48,9 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
-from vesifem.dynamics.scene import Scene, SceneError
+from vesifem.dynamics.scene import Scene, SceneError, read_toml
 
 
 class SweepError(SceneError):
@@ -117,13 +115,7 @@ class SweepSpec:
         ``--set``) change its base scene, or, for a key that is a [grid] axis, replace that
         axis's values, or set a key of its [bisect], [relax] or [cluster]."""
         path = Path(path)
-        try:
-            with open(path, "rb") as f:
-                d = tomllib.load(f)
-        except FileNotFoundError:
-            raise SweepError(f"sweep file not found: {path}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SweepError(f"{path}: invalid TOML ({exc})") from None
+        d = read_toml(path, "sweep", SweepError)
         for key, value in (base_overrides or {}).items():
             sec, dot, field = key.partition(".")
             if not dot:
