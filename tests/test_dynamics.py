@@ -46,6 +46,7 @@ def oblate_model():
     ("time", "integrator", "leapfrog", "integrator"),
     ("time", "dt", 0.0, "dt"),
     ("model", "height", -0.5, "height"),
+    ("stop", "after_transition", -1.0, "after_transition"),
 ])
 def test_scene_rejects_bad_input(section, key, value, match):
     extra = {"wall": True} if key == "height" else {}

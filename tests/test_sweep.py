@@ -126,6 +126,10 @@ def test_sweep_file_expands_points_and_axes(tmp_path):
     assert s2.scene(s2.points()[0]).shape.level == 3
     with pytest.raises(SweepError, match="no \\[bisect\\]"):
         SweepSpec.from_toml(p, {"bisect.low": 0.1})
+    s3 = SweepSpec.from_toml(p, {"shape.reduced_volume": [0.7]})  # --set: a point's key
+    assert [pt["shape.reduced_volume"] for pt in s3.points()] == [0.7, 0.7]
+    with pytest.raises(SweepError, match="no \\[\\[grid.points\\]\\] has"):
+        SweepSpec.from_toml(p, {"shape.reduced_volume": 0.65})
     q = SweepSpec.from_toml(QUICK, {"bisect.low": 0.1, "cluster.workers": 1})
     assert q.bisect.low == 0.1 and q.cluster.workers == 1
 
@@ -207,6 +211,12 @@ def test_quick_sweep_brackets_its_threshold_with_shared_shapes(quick_sweep):
     # each case started from the shared shape, with the relaxed v
     for r in rows:
         assert abs(float(r["reduced_volume_final"]) - 0.70) < 2e-3
+    # [stop] after_transition = 1: a case ends at the first output time 1 after t_tr
+    every = 0.5
+    for r in rows:
+        if r["t_tr"] != "":
+            end = min(float(r["horizon"]), float(r["t_tr"]) + 1.0)
+            assert end - 1e-9 <= float(r["t_final"]) < end + every, r["case"]
 
 
 def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
@@ -222,7 +232,8 @@ def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
 
 def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     """A case left mid-run (checkpoint, summary "interrupted") is resumed, not restarted,
-    and ends with the same row as in the uninterrupted sweep (one case of it: Ca = 2)."""
+    and ends with the same row as in the uninterrupted sweep (one case of it: Ca = 2, left
+    after its transition at γ̇t ≈ 3.7 and before its after_transition stop at 5)."""
     from vesifem.dynamics.scene import Scene
     from vesifem.io.tables import read_csv
     from vesifem.sweep import cases
@@ -241,11 +252,11 @@ def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
                             name=d.name, base_dir=spec.base_dir)
     d.mkdir(parents=True)
     (d / "partial.toml").write_text(scene.to_toml())
-    # the first 25 steps in a process with the workers' thread counts (bitwise resumable)
+    # the first 40 steps in a process with the workers' thread counts (bitwise resumable)
     env = dict(os.environ, **{v: "1" for v in THREAD_VARIABLES})
     code = ("import sys; from vesifem.dynamics.run import run; "
             "from vesifem.dynamics.scene import Scene; "
-            "run(Scene.from_toml(sys.argv[1]), out=sys.argv[2], progress=False, max_steps=25)")
+            "run(Scene.from_toml(sys.argv[1]), out=sys.argv[2], progress=False, max_steps=40)")
     subprocess.run([sys.executable, "-c", code, str(d / "partial.toml"), str(d)], env=env,
                    check=True)
     s = json.loads((d / "summary.json").read_text())
@@ -253,7 +264,8 @@ def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     (d / "summary.json").write_text(json.dumps(s))
     run_sweep(spec, out, progress=False)
     summ = json.loads((d / "summary.json").read_text())
-    assert summ.get("resumed_from_step", 0) > 0
+    assert summ.get("resumed_from_step", 0) == 40
+    assert summ["stopped_by"] == "after-transition"
     assert summ["wall_seconds_total"] > summ["wall_seconds"]  # both processes counted
     (row,) = _table(out / "results.csv")
     (ref,) = [r for r in _table(done / "results.csv") if float(r["ca"]) == 2.0]

@@ -194,8 +194,10 @@ def main(argv=None) -> int:
     sw.add_argument("--workers", type=int, help="LocalCluster worker processes (overrides "
                     "[cluster] workers)")
     sw.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                    help="change a key of the base scene, replace a grid axis, or set a "
-                    "[bisect]/[relax]/[cluster] key (repeatable), e.g. shape.level=2")
+                    help="change a key of the base scene, replace a grid axis, keep the "
+                    "[[grid.points]] with the given values, or set a [bisect]/[relax]/"
+                    "[cluster] key (repeatable), e.g. shape.level=2, "
+                    "shape.reduced_volume=[0.63,0.648]")
     sw.add_argument("--quiet", action="store_true")
     an = sub.add_parser("analyze", help="fits, tables and figures of a sweep directory")
     an.add_argument("dir")

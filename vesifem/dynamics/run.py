@@ -248,6 +248,8 @@ class _Run:
         self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0}
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
         self.last_dt = 0.0
+        self.t_cross: float | None = None  # when β first crossed 0 (reported units)
+        self.beta_prev = np.nan            # β of the last accepted state
         self.rejected = 0
         self.step_log: list = []  # (Attempt, β after it) of this process
         self.earlier_seconds = 0.0  # wall time of the processes before a resume
@@ -291,12 +293,17 @@ class _Run:
                               (self.state.step, self.state.t * plan.time_scale) if resume
                               else None)
                        if self.out is not None else None)
+        if resume:  # the steps before the checkpoint (the writer dropped any after it)
+            t_end, beta, _, _ = self._attempts()
+            self.t_cross = transition_time(t_end, beta) if t_end.size > 1 else None
+            self.beta_prev = float(beta[-1]) if beta.size else np.nan
         if self.state.step == 0 or plan.on_output_grid(self.state.step,
                                                        self.state.t * plan.time_scale):
             self.pending_frame = (self.state.step, self.state.t * plan.time_scale, P)
         if not resume:
             initial = Attempt(self.state.t, 0.0, np.nan, "initial")
             beta0 = measures(P, self.mesh.triangles).beta
+            self.beta_prev = beta0
             self.step_log.append((initial, beta0))
             if self.writer is not None:
                 self.writer.attempts([initial], plan.time_scale, beta0)
@@ -327,8 +334,17 @@ class _Run:
         self.pending_frame = None
         self.timing["io"] += time.perf_counter() - t0
 
-    def record(self, info: StepInfo, t_step: float) -> bool:
-        """The diagnostics row of the current state; True if the energy rate says stop."""
+    def note_beta(self, t0: float, t1: float, beta: float) -> None:
+        """Track the first crossing of β through 0 over the accepted step [t0, t1] (reported
+        units; linear interpolation, as :func:`transition_time`)."""
+        b0 = self.beta_prev
+        if self.t_cross is None and b0 < 0 <= beta:
+            self.t_cross = t0 - b0 * (t1 - t0) / (beta - b0)
+        self.beta_prev = beta
+
+    def record(self, info: StepInfo, t_step: float) -> str | None:
+        """The diagnostics row of the current state; the reason to stop here, if any
+        (``[stop] energy_rate`` or ``after_transition``)."""
         t_io = time.perf_counter()
         st, op, h = self.state, self.op, self.history
         P = op.surface_points(st.points)
@@ -358,11 +374,14 @@ class _Run:
                 if np.isfinite(h.e_prev) and t_rep > h.t_prev else np.inf)
         self.history = replace(h, h_prev=s.height, t_prev=t_rep, e_prev=energy)
         self.timing["io"] += time.perf_counter() - t_io
-        er = self.scene.stop.energy_rate
+        er, after = self.scene.stop.energy_rate, self.scene.stop.after_transition
         if er > 0 and rate < er:
             logger.info("energy rate %.2e below %.2e: stopping", rate, er)
-            return True
-        return False
+            return "energy-rate"
+        if after > 0 and self.t_cross is not None and t_rep >= self.t_cross + after * (1 - 1e-9):
+            logger.info("%g after the transition at %.4g: stopping", after, self.t_cross)
+            return "after-transition"
+        return None
 
     # -- the loop --------------------------------------------------------------------------
     def loop(self, max_steps: int | None) -> None:
@@ -381,16 +400,18 @@ class _Run:
                                 self.mesh.triangles).beta
                 self.step_log.extend((a, beta if a.outcome == "accepted" else np.nan)
                                      for a in attempts)
+                self.note_beta(before.t * plan.time_scale, self.state.t * plan.time_scale, beta)
                 if self.writer is not None:
                     self.writer.attempts(attempts, plan.time_scale, beta)
                 self.write_pending_frame(info.field)
                 for k in self.timing:
                     self.timing[k] += info.timings.get(k, 0.0)
-                stop = False
+                stop = None
                 if plan.is_output(self.state):
                     stop = self.record(info, time.perf_counter() - t0)
                 self.progress.update(plan.progress(self.state))
-                if stop:
+                if stop is not None:
+                    self.summary["stopped_by"] = stop
                     break
                 if plan.is_checkpoint(self.state):
                     self.checkpoint()
@@ -435,6 +456,8 @@ class _Run:
     def finish(self, status: str, error: SimulationError | None = None) -> dict:
         s = self.summary
         s["status"] = status
+        if status == "completed":
+            s.setdefault("stopped_by", "end")
         if error is not None:
             s["error"] = {"reason": error.reason, "message": str(error), "t": error.t}
         diag = {c: np.array([r[c] for r in self.rows], float) for c in COLUMNS} \

@@ -39,6 +39,8 @@ Example (demos/scenes/wall_shear.toml)::
 
     [stop]
     energy_rate = 0.0        # stop when |dE/dt| / E falls below this (relaxations), 0 = off
+    after_transition = 0.0   # end the run this long (reported units) after β first crossed 0
+                             # (threshold sweeps need t_tr, not the tank-treading), 0 = off
 
     [bem]
     backend = "auto"         # single layer: "auto", "dense", "corrected" or "fmm"
@@ -139,6 +141,7 @@ class OutputSpec:
 @dataclass
 class StopSpec:
     energy_rate: float = 0.0
+    after_transition: float = 0.0
     area_tol: float = 0.02
     volume_tol: float = 0.02
     min_gap: float = 0.05
@@ -287,6 +290,8 @@ class Scene:
             raise SceneError("[stop] area_tol, volume_tol must be > 0 and min_gap >= 0")
         if st.energy_rate < 0 or st.max_velocity <= 0:
             raise SceneError("[stop] energy_rate must be >= 0 and max_velocity > 0")
+        if not (st.after_transition >= 0 and math.isfinite(st.after_transition)):
+            raise SceneError("[stop] after_transition must be a finite time >= 0 (0 = off)")
         self._check_bem()
 
     def _check_bem(self) -> None:

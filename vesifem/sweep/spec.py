@@ -113,7 +113,8 @@ class SweepSpec:
     def from_toml(cls, path, base_overrides: dict[str, Any] | None = None) -> SweepSpec:
         """Read a sweep file; ``base_overrides`` ({"section.key": value}, the command line's
         ``--set``) change its base scene, or, for a key that is a [grid] axis, replace that
-        axis's values, or set a key of its [bisect], [relax] or [cluster]."""
+        axis's values, or, for a key of the explicit ``[[grid.points]]``, keep the points with
+        those values, or set a key of its [bisect], [relax] or [cluster]."""
         path = Path(path)
         d = read_toml(path, "sweep", SweepError)
         for key, value in (base_overrides or {}).items():
@@ -121,10 +122,14 @@ class SweepSpec:
             if not dot:
                 raise SweepError(f"--set {key}: expected section.key=value")
             grid = d.get("grid", {})
+            points = grid.get("points") if isinstance(grid, dict) else None
             if sec in ("bisect", "relax", "cluster"):
                 if not isinstance(d.get(sec), dict):
                     raise SweepError(f"--set {key}: the sweep has no [{sec}] section")
                 d[sec][field] = value
+            elif isinstance(points, list) and any(key in _flatten_point(p) for p in points
+                                                  if isinstance(p, dict)):
+                grid["points"] = _select_points(points, key, value)
             elif key in grid or field in grid.get(sec, {}):  # an axis: these values only
                 values = value if isinstance(value, list) else [value]
                 if key in grid:
@@ -302,6 +307,15 @@ def _flatten(grid: dict, prefix: str = "") -> dict[str, list]:
         else:
             raise SweepError(f"[grid] {key} must be a list of values")
     return out
+
+
+def _select_points(points: list, key: str, value) -> list:
+    """The explicit grid points whose ``key`` is one of ``value`` (a value or a list)."""
+    values = value if isinstance(value, list) else [value]
+    kept = [p for p in points if isinstance(p, dict) and _flatten_point(p).get(key) in values]
+    if not kept:
+        raise SweepError(f"--set {key}: no [[grid.points]] has {key} in {values}")
+    return kept
 
 
 def _flatten_point(point: dict, prefix: str = "") -> dict[str, Any]:
