@@ -128,7 +128,7 @@ def test_sweep_file_expands_points_and_axes(tmp_path):
         SweepSpec.from_toml(p, {"bisect.low": 0.1})
     s3 = SweepSpec.from_toml(p, {"shape.reduced_volume": [0.7]})  # --set: a point's key
     assert [pt["shape.reduced_volume"] for pt in s3.points()] == [0.7, 0.7]
-    with pytest.raises(SweepError, match="no \\[\\[grid.points\\]\\] has"):
+    with pytest.raises(SweepError, match=r"no \[\[grid\.points\]\] has"):
         SweepSpec.from_toml(p, {"shape.reduced_volume": 0.65})
     q = SweepSpec.from_toml(QUICK, {"bisect.low": 0.1, "cluster.workers": 1})
     assert q.bisect.low == 0.1 and q.cluster.workers == 1
