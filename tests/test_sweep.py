@@ -193,6 +193,9 @@ def test_quick_sweep_brackets_its_threshold_with_shared_shapes(quick_sweep):
     rows = read_csv(out / "results.csv")
     assert rows and all(r["status"] == "completed" for r in rows)
     assert all(r["nodes"] == "162" for r in rows)
+    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    assert len(set(header)) == len(header)  # one column per quantity
+    assert all(float(r["h0"]) == 1.1 and float(r["height"]) > 0.5 for r in rows)
     (br,) = read_csv(out / "brackets.csv")
     assert br["status"] == "converged"
     lo, hi = float(br["low"]), float(br["high"])

@@ -34,7 +34,7 @@ from vesifem.dynamics.prepare import RELAX_AREA_RELAXATION, RELAX_METHOD
 logger = logging.getLogger(__name__)
 
 #: columns of a sweep's results.csv after the parameters
-ROW_COLUMNS = ["case", "group", "reduced_volume", "kind", "wall", "height", "ca",
+ROW_COLUMNS = ["case", "group", "reduced_volume", "kind", "wall", "h0", "ca",
                "perturbation", "level", "status", "reason", "t_tr", "beta", "theta", "taylor_dxy",
                "height", "lift_velocity", "reduced_volume_final", "t_final", "horizon",
                "seconds", "nodes", "integrator", "operator", "dt", "tol", "energy_8pi",
@@ -198,7 +198,7 @@ def case_row(out: Path, scene: dict) -> dict[str, Any]:
     t, sh, m = scene["time"], scene["shape"], scene["model"]
     row: dict[str, Any] = {c: nan for c in ROW_COLUMNS}
     row.update(reduced_volume=sh["reduced_volume"], kind=sh["kind"], wall=m["wall"],
-               height=m["height"] if m["wall"] else nan, ca=m["ca"],
+               h0=m["height"] if m["wall"] else nan, ca=m["ca"],
                perturbation=sh["perturbation"], level=sh["level"])
     row.update(case=out.name, status="", reason="", integrator=t["integrator"],
                operator=scene["model"]["operator"], dt=t["dt"],
