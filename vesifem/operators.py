@@ -233,16 +233,20 @@ class OperatorTraits:
         vertex_smoothing: whether tangential umbrella smoothing of the vertices keeps the
             operator's geometric accuracy (not for 6-node meshes: the vertices move at the
             accuracy of the coarse vertex mesh, measured 0.3 % in area, where P2 is at 1e-5).
+        edge_flips: whether the operator can be rebuilt on the same nodes with flipped edges
+            (:mod:`vesifem.geometry.flips`): the flat P1 meshes; not Loop (the control mesh
+            defines the limit surface) nor 6-node meshes (a flip would need new edge nodes).
     """
 
     mesh_order: int = 1
     vertex_smoothing: bool = True
+    edge_flips: bool = False
 
 
 _TRAITS: dict[str, OperatorTraits] = {
     "loop": OperatorTraits(),
-    "fem-p1": OperatorTraits(),
-    "fem-p1-lumped": OperatorTraits(),
+    "fem-p1": OperatorTraits(edge_flips=True),
+    "fem-p1-lumped": OperatorTraits(edge_flips=True),
     "fem-p2": OperatorTraits(mesh_order=2, vertex_smoothing=False),
 }
 

@@ -15,7 +15,8 @@ gap            the gap to the wall below ``[stop] min_gap``
 solver         a linear or nonlinear solve did not converge, or a singular matrix
 memory         the machine ran out of memory
 dt-min         an adaptive step fell below ``[time] dt_min``
-mesh           the surface mesh became invalid for an operator
+mesh           the surface mesh became invalid for an operator, or a triangle angle fell
+               below ``[stop] min_angle``
 interrupted    SIGINT or SIGTERM (the run is resumable from its last checkpoint)
 =============  =====================================================================
 """
@@ -158,5 +159,12 @@ class Monitor:
         """All checks on an accepted state; it becomes the orientation reference."""
         self.check_points(P, t, vmax)
         drifts = self.drifts(P, t)
+        floor = self.stop.min_angle
+        if floor > 0:
+            amin, _ = mesh_quality(P, self.corners)
+            if amin < floor:
+                raise SimulationError("mesh", f"smallest triangle angle {amin:.3g} deg below "
+                                      f"[stop] min_angle = {floor:g} (mesh quality: see "
+                                      "[model] flip_angle and regularize)", t)
         self.normals = face_normals(P, self.corners)
         return drifts

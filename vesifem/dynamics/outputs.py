@@ -85,14 +85,24 @@ class History:
     rejected: float = 0.0
 
 
-def save_checkpoint(path: Path, state: VesicleState, history: History) -> None:
+def save_checkpoint(path: Path, state: VesicleState, history: History,
+                    triangles: np.ndarray | None = None) -> None:
+    """Write the state and history; ``triangles``: the mesh's connectivity where edge flips
+    changed it (None: the run's initial mesh)."""
     buf = io.BytesIO()
     n = state.points.shape
+    extra = {} if triangles is None else {"triangles": np.asarray(triangles, dtype=np.int64)}
     np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
              past_t=np.array([t for t, _ in state.past], dtype=np.float64),
              past_points=np.array([p for _, p in state.past]).reshape(-1, *n),
-             **asdict(history))
+             **asdict(history), **extra)
     atomic_write(path, buf.getvalue())
+
+
+def load_triangles(path: Path) -> np.ndarray | None:
+    """The connectivity a checkpoint was written with, if edge flips had changed it."""
+    with np.load(path, allow_pickle=False) as ck:
+        return np.array(ck["triangles"]) if "triangles" in ck.files else None
 
 
 def load_checkpoint(path: Path) -> tuple[VesicleState, History]:

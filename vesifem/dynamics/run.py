@@ -51,6 +51,7 @@ from vesifem.dynamics.outputs import (
     Writer,
     atomic_write,
     load_checkpoint,
+    load_triangles,
     provenance,
     read_diagnostics,
     save_checkpoint,
@@ -65,10 +66,12 @@ from vesifem.dynamics.prepare import (
     place,
     relax,
 )
+from vesifem.dynamics.regularize import project_area_volume
 from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
 from vesifem.dynamics.stepper import Attempt, Corrections, StepControl, Stepper, advance_adaptive
 from vesifem.geometry import measures
+from vesifem.geometry.flips import delaunay_flips
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.io.tables import read_csv
 from vesifem.operators import SurfaceOperator, make_operator
@@ -245,7 +248,10 @@ class _Run:
         self.t_start = t_start
         self.show_progress = progress
         self.rows: list[dict] = []
-        self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0}
+        self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0, "remesh": 0.0}
+        self.initial_triangles = mesh.triangles
+        self.flips = 0  # edge flips made by this process
+        self.writer: Writer | None = None
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
         self.last_dt = 0.0
         self.t_cross: float | None = None  # when β first crossed 0 (reported units)
@@ -265,6 +271,9 @@ class _Run:
             if ckpt is None or not ckpt.exists():
                 raise SceneError(f"no checkpoint to resume from in {self.out}")
             self.state, self.history = load_checkpoint(ckpt)
+            tri = load_triangles(ckpt)
+            if tri is not None:  # edge flips had changed the connectivity
+                self.rebuild(tri, self.state)
             self.summary["resumed_from_step"] = self.state.step
             self.earlier_seconds = _earlier_seconds(ckpt.with_name("summary.json"))
             logger.info("resuming at step %d (t = %g)", self.state.step,
@@ -273,22 +282,10 @@ class _Run:
         else:
             self.state, self.history = _initial_state(scene, self.mesh, op)
         self.rejected = int(self.history.rejected)
-        m = scene.model
-        self.model = VesicleModel(op, wall=m.wall, shear_rate=scene.shear_rate,
-                                  **_model_kwargs(scene))
-        if np.isfinite(self.history.reference_area):
-            self.model.reference_area = self.history.reference_area
-        self.model.reference_volume = self.history.volume0
+        self.make_stepper()
         self.summary["provenance"] = provenance(self.model.bem_options)
+        op = self.op
         P = op.surface_points(self.state.points)
-        monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, self.history.area0,
-                          self.history.volume0, face_normals(P, np.asarray(self.mesh.corners)))
-        h = self.history
-        corrections = Corrections(m.regularize * plan.time_scale,
-                                  h.area0 if m.area_correction else None,
-                                  h.volume0 if m.volume_correction else None)
-        self.stepper = Stepper(self.model, scene.time.integrator, corrections, monitor,
-                               plan.time_scale, scene.time.trap_tol, scene.time.trap_maxiter)
         self.writer = (Writer(self.out, scene, self.mesh, plan.on_output_grid,
                               (self.state.step, self.state.t * plan.time_scale) if resume
                               else None)
@@ -309,6 +306,58 @@ class _Run:
                 self.writer.attempts([initial], plan.time_scale, beta0)
             self.checkpoint()
 
+    def make_stepper(self) -> None:
+        """Model, monitor and stepper on the current mesh and operator."""
+        scene, m, h = self.scene, self.scene.model, self.history
+        self.model = VesicleModel(self.op, wall=m.wall, shear_rate=scene.shear_rate,
+                                  **_model_kwargs(scene))
+        if np.isfinite(h.reference_area):
+            self.model.reference_area = h.reference_area
+        self.model.reference_volume = h.volume0
+        P = self.op.surface_points(self.state.points)
+        monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, h.area0, h.volume0,
+                          face_normals(P, np.asarray(self.mesh.corners)))
+        corrections = Corrections(m.regularize * self.plan.time_scale,
+                                  h.area0 if m.area_correction else None,
+                                  h.volume0 if m.volume_correction else None)
+        self.stepper = Stepper(self.model, scene.time.integrator, corrections, monitor,
+                               self.plan.time_scale, scene.time.trap_tol,
+                               scene.time.trap_maxiter)
+
+    def rebuild(self, triangles: np.ndarray, state: VesicleState) -> None:
+        """The mesh with new connectivity on the nodes of ``state`` and its operator."""
+        self.mesh = SurfaceMesh(np.asarray(state.points), triangles)
+        self.op = make_operator(self.scene.model.operator, self.mesh,
+                                kappa=self.scene.model.kappa)
+        if self.writer is not None:
+            self.writer.mesh = self.mesh
+
+    def flip_edges(self) -> None:
+        """Edge flips after an accepted step whose smallest angle is below ``[model]
+        flip_angle`` (:mod:`vesifem.geometry.flips`); the area and volume are then restored
+        as after a step, and the operator and model rebuilt."""
+        limit = self.scene.model.flip_angle
+        P = np.asarray(self.state.points)
+        if limit <= 0 or mesh_quality(P, np.asarray(self.mesh.corners))[0] >= limit:
+            return
+        t0 = time.perf_counter()
+        tri, n = delaunay_flips(P, self.mesh.triangles)
+        if n:
+            self.flips += n
+            reference_area = self.model.reference_area
+            c = self.stepper.corrections
+            if c.area0 is not None or c.volume0 is not None:
+                self.state = self.state.replace(
+                    points=project_area_volume(P, tri, c.area0, c.volume0))
+            self.rebuild(tri, self.state)
+            self.make_stepper()
+            self.model.reference_area = reference_area
+        self.timing["remesh"] += time.perf_counter() - t0
+
+    def flips_changed(self) -> bool:
+        """Whether edge flips changed the connectivity from the run's initial mesh."""
+        return not np.array_equal(self.mesh.triangles, self.initial_triangles)
+
     # -- pieces of a step ------------------------------------------------------------------
     def checkpoint(self) -> None:
         """Save the state; the next semi-implicit step refactorises (as in a resumed run)."""
@@ -319,7 +368,8 @@ class _Run:
         self.history = replace(self.history,
                                reference_area=ref if ref is not None else np.nan,
                                dt_next=self.plan.dt_next, rejected=self.rejected)
-        save_checkpoint(self.out / "checkpoint.npz", self.state, self.history)
+        save_checkpoint(self.out / "checkpoint.npz", self.state, self.history,
+                        self.mesh.triangles if self.flips_changed() else None)
         self.model.invalidate_preconditioner()
         self.timing["io"] += time.perf_counter() - t0
 
@@ -395,6 +445,7 @@ class _Run:
                 before = self.state
                 self.state, info, attempts = plan.advance(self.stepper, self.state)
                 self.last_dt = self.state.t - before.t
+                self.flip_edges()
                 self.rejected += sum(a.outcome != "accepted" for a in attempts)
                 beta = measures(self.op.surface_points(self.state.points),
                                 self.mesh.triangles).beta
@@ -469,6 +520,7 @@ class _Run:
         # t_tr from β after every accepted step (finer than the rows), from t = 0
         s["transition_time"] = transition_time(t_end, beta) if t_end.size > 1 else None
         s["steps"] = int(st.step) if st is not None else 0
+        s["edge_flips"] = self.flips  # made by this process
         s["t_final"] = float(st.t * self.plan.time_scale) if st is not None else 0.0
         s["wall_seconds"] = time.perf_counter() - self.t_start
         s["wall_seconds_total"] = self.earlier_seconds + s["wall_seconds"]
@@ -547,4 +599,4 @@ def run(scene: Scene, out=None, resume: bool = False, progress: bool = True,
         r.finish("interrupted" if fault.reason == "interrupted" else "failed", fault)
         raise fault from exc
     diag = r.finish("completed")
-    return Result(diag, r.state, op, r.summary, out, r.rows)
+    return Result(diag, r.state, r.op, r.summary, out, r.rows)

@@ -21,6 +21,9 @@ Example (demos/scenes/wall_shear.toml)::
     volume_constraint = false  # or: the volume as a constraint of the solve (a pressure)
     regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off;
                              # regularize × dt (the fraction moved per step) must be <= 0.5
+    flip_angle = 30.0        # after an accepted step whose smallest triangle angle (degrees)
+                             # is below this, flip the non-Delaunay edges (P1 operators;
+                             # vesifem.geometry.flips), 0 = off
 
     [time]
     integrator = "semi-implicit-2" # "euler", "rk2", "trapezoidal", "semi-implicit",
@@ -39,6 +42,7 @@ Example (demos/scenes/wall_shear.toml)::
 
     [stop]
     energy_rate = 0.0        # stop when |dE/dt| / E falls below this (relaxations), 0 = off
+    min_angle = 0.0          # the fault "mesh" when a triangle angle falls below this (deg)
     after_transition = 0.0   # end the run this long (reported units) after β first crossed 0
                              # (threshold sweeps need t_tr, not the tank-treading), 0 = off
 
@@ -115,6 +119,7 @@ class ModelSpec:
     volume_correction: bool = False
     volume_constraint: bool = False
     regularize: float = 0.0
+    flip_angle: float = 0.0
 
 
 @dataclass
@@ -142,6 +147,7 @@ class OutputSpec:
 class StopSpec:
     energy_rate: float = 0.0
     after_transition: float = 0.0
+    min_angle: float = 0.0
     area_tol: float = 0.02
     volume_tol: float = 0.02
     min_gap: float = 0.05
@@ -260,6 +266,12 @@ class Scene:
             raise SceneError(f"[model] gmres_rtol must lie in (0, 1), got {m.gmres_rtol}")
         if m.area_relaxation < 0 or m.regularize < 0:
             raise SceneError("[model] area_relaxation and regularize must be >= 0")
+        if not 0.0 <= m.flip_angle < 60.0:
+            raise SceneError("[model] flip_angle must lie in [0, 60) degrees (0 = off)")
+        if m.flip_angle > 0 and not operator_traits(m.operator).edge_flips:
+            raise SceneError(f"[model] flip_angle > 0 (edge flips) is not available for "
+                             f"{m.operator}: only the flat P1 operators (fem-p1, "
+                             "fem-p1-lumped) are rebuilt on flipped meshes")
         if m.regularize > 0 and not operator_traits(m.operator).vertex_smoothing:
             raise SceneError(f"[model] regularize > 0 is not available for {m.operator}: the "
                              "umbrella smoothing of the vertices is only as accurate as the "
@@ -290,6 +302,8 @@ class Scene:
             raise SceneError("[stop] area_tol, volume_tol must be > 0 and min_gap >= 0")
         if st.energy_rate < 0 or st.max_velocity <= 0:
             raise SceneError("[stop] energy_rate must be >= 0 and max_velocity > 0")
+        if not 0.0 <= st.min_angle < 60.0:
+            raise SceneError("[stop] min_angle must lie in [0, 60) degrees (0 = off)")
         if not (st.after_transition >= 0 and math.isfinite(st.after_transition)):
             raise SceneError("[stop] after_transition must be a finite time >= 0 (0 = off)")
         self._check_bem()

@@ -1,0 +1,158 @@
+"""Edge flips (vesifem.geometry.flips) and the runs that use them ([model] flip_angle)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from vesifem.dynamics.monitor import mesh_quality
+from vesifem.geometry import icosphere
+from vesifem.geometry.flips import delaunay_flips
+from vesifem.geometry.mesh import SurfaceMesh
+
+
+def _opposite_angle_sums(P, tri):
+    """Largest sum of the two angles opposite an edge, over the edges (radians)."""
+    opp = {}
+    for t in tri:
+        for k in range(3):
+            a, b, c = t[k], t[(k + 1) % 3], t[(k + 2) % 3]
+            u, w = P[a] - P[c], P[b] - P[c]
+            ang = np.arccos(np.clip(u @ w / np.linalg.norm(u) / np.linalg.norm(w), -1, 1))
+            opp.setdefault((min(a, b), max(a, b)), []).append(ang)
+    return max(sum(v) for v in opp.values())
+
+
+def _twisted_sphere(level=3, turns=0.6):
+    """A unit sphere whose nodes are rotated about z by an angle growing with z (an
+    area-preserving map): the triangles are sheared along the parallels as in tank-treading,
+    the nodes stay on the sphere."""
+    m = icosphere(level)
+    P = np.array(m.points)
+    phi = np.pi * turns * P[:, 2]
+    c, s = np.cos(phi), np.sin(phi)
+    Q = np.stack([c * P[:, 0] - s * P[:, 1], s * P[:, 0] + c * P[:, 1], P[:, 2]], axis=1)
+    return Q, np.array(m.triangles)
+
+
+def test_flips_restore_a_sheared_mesh_without_moving_nodes():
+    P, tri = _twisted_sphere()
+    a0, r0 = mesh_quality(P, tri)
+    new, n = delaunay_flips(P, tri)
+    assert n > 0
+    mesh = SurfaceMesh(P, new)  # a valid closed, consistently oriented manifold
+    assert mesh.topology.euler_characteristic() == 2
+    a1, r1 = mesh_quality(P, new)
+    # the untwisted icosphere's smallest angle is 54°, the twist made it 11° and stretched the
+    # edges; flips alone cannot move a node (near the valence-5 vertices the twisted nodes
+    # themselves make poor triangles: the run's tangential smoothing moves them), but they
+    # never make the smallest angle or the edge ratio worse
+    assert a0 < 15 and a1 >= a0 and r1 < r0, (a0, a1, r0, r1)
+    # Delaunay: no edge's opposite angles sum to more than π (1 + the flip tolerance);
+    # on the sphere the criterion is the flat triangles' one, so up to the curvature's O(h²)
+    assert _opposite_angle_sums(P, new) <= np.pi * (1 + 1e-3) + 1e-12
+    # the nodes are on the sphere: the volume changes only by the chords' O(h²)
+    v_exact = 4 * np.pi / 3
+    assert abs(mesh.signed_volume() - v_exact) < abs(SurfaceMesh(P, tri).signed_volume()
+                                                     - v_exact) + 0.01 * v_exact
+
+
+def test_a_delaunay_mesh_is_left_alone():
+    m = icosphere(3)
+    new, n = delaunay_flips(np.array(m.points), np.array(m.triangles))
+    assert n == 0 and np.array_equal(new, m.triangles)
+
+
+def test_a_quad_flips_to_its_short_diagonal_only():
+    # two triangles of a flat rhombus sharing its long diagonal (a, b)
+    P = np.array([[-2.0, 0, 0], [2.0, 0, 0], [0, 0.5, 0], [0, -0.5, 0]])
+    # a tetrahedron-like closed surface is not needed for the local rule: check one pair
+    tri = np.array([[0, 1, 2], [1, 0, 3]])
+    new, n = delaunay_flips(P, tri, min_valence=0)
+    assert n == 1
+    assert {tuple(sorted(t)) for t in new} == {(0, 2, 3), (1, 2, 3)}
+    # orientation kept: both new normals point like the old ones (+z)
+    for t in new:
+        nrm = np.cross(P[t[1]] - P[t[0]], P[t[2]] - P[t[0]])
+        assert nrm[2] > 0
+    again, n2 = delaunay_flips(P, new, min_valence=0)
+    assert n2 == 0 and np.array_equal(again, new)
+
+
+def test_flips_refuse_a_ridge_and_curved_meshes():
+    # the same rhombus folded along the long diagonal by 90°: not flipped (a ridge)
+    P = np.array([[-2.0, 0, 0], [2.0, 0, 0], [0, 0.5, 0], [0, 0, 0.5]])
+    _, n = delaunay_flips(P, np.array([[0, 1, 2], [1, 0, 3]]), min_valence=0)
+    assert n == 0
+    with pytest.raises(ValueError, match=r"\(T, 3\)"):
+        delaunay_flips(P, np.zeros((2, 6), dtype=int))
+
+
+# -- runs ------------------------------------------------------------------------------------
+
+
+def _tank_treading(flip_angle, end, relax_time=0.2, **stop):
+    from vesifem.dynamics.scene import Scene
+
+    return Scene.from_dict({
+        "shape": {"kind": "prolate", "reduced_volume": 0.635, "level": 2,
+                  "relax_time": relax_time, "relax_dt": 0.02},
+        "model": {"operator": "fem-p1-lumped", "wall": False, "ca": 2.0, "regularize": 2.0,
+                  "flip_angle": flip_angle, "area_relaxation": 10.0,
+                  "volume_constraint": True, "area_correction": True,
+                  "volume_correction": True},
+        "time": {"integrator": "semi-implicit", "dt": 0.1, "end": end},
+        "output": {"every": 0.5, "checkpoint_every": 1.0, "vtu": False, "plots": False},
+        "stop": stop}, name="tank")
+
+
+def test_flips_keep_a_tank_treading_mesh_and_resume_bitwise(tmp_path):
+    """162 nodes, v = 0.635, Ca = 2, free space, tank-treading to γ̇t = 8: without flips
+    the smallest angle falls below 15° (measured 10-12° by γ̇t = 8); with flip_angle = 20 it
+    stays at or above 15° (the issue's bound) at every row and the edge ratio below that of
+    the run without flips (at 162 nodes the prolate's tips and waist differ in edge length:
+    the issue's ratio bound 5 is checked at 642 nodes by the slow test), area and volume are
+    kept, and a run resumed from a checkpoint taken after flips ends bitwise identically."""
+    from vesifem.dynamics.outputs import load_checkpoint, load_triangles
+    from vesifem.dynamics.run import run
+
+    res = run(_tank_treading(20.0, 8.0), out=tmp_path / "a", progress=False)
+    d = res.diagnostics
+    assert res.summary["edge_flips"] > 0
+    assert d["min_angle_deg"].min() >= 15.0
+    assert np.abs(d["area_drift"]).max() < 1e-6 and np.abs(d["volume_drift"]).max() < 1e-6
+    ref = run(_tank_treading(0.0, 8.0), out=None, progress=False).diagnostics
+    assert ref["min_angle_deg"].min() < 15.0  # the defect the flips cure
+    assert d["edge_ratio"].max() < ref["edge_ratio"].max()
+    # resume: a copy of the run stopped at γ̇t = 4 (after flips), then continued
+    part = run(_tank_treading(20.0, 4.0), out=tmp_path / "b", progress=False)
+    assert part.summary["edge_flips"] > 0
+    assert load_triangles(tmp_path / "b" / "checkpoint.npz") is not None
+    again = run(_tank_treading(20.0, 8.0), out=tmp_path / "b", resume=True, progress=False)
+    A = load_checkpoint(tmp_path / "a" / "checkpoint.npz")[0]
+    B = load_checkpoint(tmp_path / "b" / "checkpoint.npz")[0]
+    assert np.array_equal(A.points, B.points)
+    assert np.array_equal(load_triangles(tmp_path / "a" / "checkpoint.npz"),
+                          load_triangles(tmp_path / "b" / "checkpoint.npz"))
+    assert np.array_equal(again.diagnostics["beta"], d["beta"])
+
+
+def test_a_mesh_below_the_angle_floor_is_a_fault(tmp_path):
+    from vesifem.dynamics.run import SimulationError, run
+
+    # unrelaxed (the spheroid's mesh starts above 15°), no flips: the shear brings it below
+    with pytest.raises(SimulationError, match="min_angle") as exc:
+        run(_tank_treading(0.0, 8.0, relax_time=0.0, min_angle=15.0), out=tmp_path,
+            progress=False)
+    assert exc.value.reason == "mesh" and exc.value.t > 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["status"] == "failed" and s["error"]["reason"] == "mesh"
+    assert (tmp_path / "checkpoint.npz").exists()
+
+
+@pytest.mark.parametrize("operator", ["loop", "fem-p2"])
+def test_flips_are_refused_where_the_operator_cannot_be_rebuilt(operator):
+    from vesifem.dynamics.scene import Scene, SceneError
+
+    with pytest.raises(SceneError, match="flip_angle"):
+        Scene.from_dict({"model": {"operator": operator, "flip_angle": 20.0}})
