@@ -26,14 +26,14 @@ QUICK = ROOT / "demos" / "sweeps" / "quick.toml"
 # -- bisection -------------------------------------------------------------------------------
 
 def _bisect(threshold: float, low: float, high: float, width: float, log: bool = False,
-            parallel: int = 1):
+            parallel: int = 1, fails_below: float = 0.0):
     results: dict[float, bool | None] = {}
     for _ in range(100):
         br = next_values(results, low, high, width, log, parallel)
         if br.status != "running":
             return br, len(results)
         for v in br.pending:
-            results[v] = v > threshold
+            results[v] = None if v < fails_below else v > threshold
     raise AssertionError("the bisection did not end")
 
 
@@ -54,11 +54,27 @@ def test_geometric_bisection_has_a_relative_width(parallel):
         assert n <= max_cases(0.02, 2.0, 0.05, log=True, parallel=parallel)
 
 
+@pytest.mark.parametrize("parallel", [1, 2])
+def test_bisection_moves_up_from_a_failed_lower_end(parallel):
+    """Cases below 0.06 fail (a vesicle tumbling into the wall at small Ca): the threshold
+    above them is still bracketed; failures up to the threshold itself end as "failed" with
+    the bracket (highest failure, lowest value above)."""
+    for threshold in (0.07, 0.52):
+        br, n = _bisect(threshold, 0.02, 2.0, 0.05, log=True, parallel=parallel,
+                        fails_below=0.06)
+        assert br.status == "converged" and br.low < threshold < br.high, (threshold, br)
+        assert br.high / br.low <= 1.05 * (1 + 1e-12)
+    br, _ = _bisect(0.3, 0.02, 2.0, 0.05, log=True, parallel=parallel, fails_below=0.5)
+    assert br.status == "failed" and br.low < 0.5 <= br.high
+    assert br.high / br.low <= 1.05 * (1 + 1e-12)
+
+
 def test_bisection_reports_out_of_range_failed_and_non_monotone():
     assert next_values({}, 0.1, 1.0, 0.1).pending == (0.1, 1.0)
     assert next_values({0.1: True, 1.0: True}, 0.1, 1.0, 0.1).status == "below_range"
     assert next_values({0.1: False, 1.0: False}, 0.1, 1.0, 0.1).status == "above_range"
-    assert next_values({0.1: None, 1.0: True}, 0.1, 1.0, 0.1).status == "failed"
+    assert next_values({0.1: True, 1.0: None}, 0.1, 1.0, 0.1).status == "failed"
+    assert next_values({0.1: None, 1.0: True}, 0.1, 1.0, 0.1).pending == (0.55,)
     assert next_values({0.1: False, 1.0: True, 0.55: None}, 0.1, 1.0, 0.1).status == "failed"
     assert next_values({0.1: False, 1.0: True, 0.3: True, 0.6: False}, 0.1, 1.0,
                        0.01).status == "non_monotone"

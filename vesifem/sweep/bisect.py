@@ -5,6 +5,12 @@ threshold: e.g. the run transitioned), False (below) or None (no answer: the cas
 The threshold x_c of a monotone criterion is bracketed by the largest value known below and
 the smallest known above; :func:`next_values` says what to run next, given every result so far,
 so that a sweep that is stopped and restarted continues the same bisection.
+
+A lower end that fails (e.g. at very small Ca a vesicle near the wall tumbles into it) does not
+end the bisection: the search moves up from the highest failure below every answer, in the
+same rounds, until a value answers below the threshold (then it bisects as usual), or the
+failures reach the lowest value above it to within ``width`` (status "failed", the bracket
+(highest failure, lowest value above)).
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ class Bracket:
         status: "running", "converged" (high - low <= width), "below_range" (the lower end
             is already above the threshold), "above_range" (the upper end is still below),
             "non_monotone" (a value below the threshold lies above one that is above),
-            "failed" (a needed case gave no answer).
+            "failed" (a needed case gave no answer: the upper end, one inside the
+            bracket, or every value tried below the lowest one above).
         low, high: the bracket (largest value below, smallest above; None where unknown).
         pending: the values to run next (empty unless running).
     """
@@ -56,14 +63,21 @@ def next_values(results: dict[float, bool | None], low: float, high: float,
     ends = [v for v in (low, high) if v not in results]
     if ends:
         return Bracket("running", None, None, tuple(ends))
-    if results[low] is None or results[high] is None:
+    k = max(1, int(parallel))
+    if results[high] is None:
         return Bracket("failed", None, None)
     if results[low]:
         return Bracket("below_range", None, low)
-    if not results[high]:
+    if results[high] is False:
         return Bracket("above_range", high, None)
     below = [v for v, r in results.items() if r is False]
     above = [v for v, r in results.items() if r is True]
+    if not below:  # the lower end failed: search upwards from the failures
+        top = min(above)
+        floor = max(v for v, r in results.items() if r is None and v < top)
+        if _span(floor, top, log) <= _span_limit(width, log):
+            return Bracket("failed", floor, top)
+        return Bracket("running", floor, top, _divide(floor, top, k, log))
     lo, hi = max(below), min(above)
     if lo > hi:
         return Bracket("non_monotone", lo, hi)
@@ -72,11 +86,14 @@ def next_values(results: dict[float, bool | None], low: float, high: float,
         return Bracket("failed", lo, hi)
     if _span(lo, hi, log) <= _span_limit(width, log):
         return Bracket("converged", lo, hi)
-    k = max(1, int(parallel))
+    return Bracket("running", lo, hi, _divide(lo, hi, k, log))
+
+
+def _divide(lo: float, hi: float, k: int, log: bool) -> tuple[float, ...]:
+    """The k values that divide (lo, hi) into k + 1 equal parts (geometric with ``log``)."""
     fr = [i / (k + 1) for i in range(1, k + 1)]
-    mids = tuple(lo * (hi / lo) ** f for f in fr) if log else tuple(lo + (hi - lo) * f
+    return tuple(lo * (hi / lo) ** f for f in fr) if log else tuple(lo + (hi - lo) * f
                                                                    for f in fr)
-    return Bracket("running", lo, hi, mids)
 
 
 def _span(lo: float, hi: float, log: bool) -> float:
