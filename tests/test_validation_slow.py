@@ -120,3 +120,45 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
         tts[op] = run(s, out=tmp_path / op, progress=False).summary["transition_time"]
     assert None not in tts.values()
     assert abs(tts["loop"] - tts["fem-p1-lumped"]) < 0.15 * tts["loop"], tts
+
+
+def _tank_treading(level, ca, wall, flip_angle, end):
+    return scene(shape={"kind": "prolate", "level": level, "relax_time": 0.2,
+                        "relax_dt": 0.02},
+                 model={"wall": wall, "height": 1.1, "ca": ca, "flip_angle": flip_angle,
+                        "volume_constraint": True},
+                 time={"integrator": "semi-implicit-2", "adaptive": True, "tol": 1e-3,
+                       "dt": 0.05, "dt_max": 0.25, "end": end},
+                 output={"every": 0.5, "checkpoint_every": 2.0})
+
+
+@pytest.mark.parametrize("wall", [True, False], ids=["wall", "free"])
+@pytest.mark.parametrize("ca", [0.7, 2.0, 10.0])
+def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
+    """The mesh-quality bounds of the issue over γ̇t = 40 of tank-treading (v = 0.635 prolate,
+    642 nodes, fem-p1-lumped, regularize = 2, flip_angle = 20): smallest angle >= 15° and edge
+    ratio <= 5 at every row, area and volume kept. Without flips the same set-up falls to
+    4.7° and ratio 14 by γ̇t = 10 (free space, Ca = 2, measured)."""
+    res = run(_tank_treading(3, ca, wall, 20.0, 40.0), out=tmp_path, progress=False)
+    d = res.diagnostics
+    assert res.summary["status"] == "completed"
+    assert d["min_angle_deg"].min() >= 15.0, d["min_angle_deg"].min()
+    assert d["edge_ratio"].max() <= 5.0, d["edge_ratio"].max()
+    assert np.abs(d["reduced_volume"] - d["reduced_volume"][0]).max() < 1e-3
+
+
+def test_flips_change_the_shape_less_than_the_discretisation_error(tmp_path):
+    """Free space, Ca = 2, γ̇t = 10 of tank-treading: β and θ with and without flips at 642
+    nodes differ by less than the 642-node discretisation error, estimated from the 162- and
+    642-node runs as |x_162 - x_642| / 3 (second order in h). Measured (fixed steps 0.05,
+    γ̇t = 10): β 0.3683 / 0.3699, θ 0.2073 / 0.2055 with / without flips; at 162 nodes
+    β ≈ 0.34."""
+    out = {}
+    for name, level, flips in (("coarse", 2, 0.0), ("fine", 3, 0.0), ("flipped", 3, 20.0)):
+        d = run(_tank_treading(level, 2.0, False, flips, 10.0), out=tmp_path / name,
+                progress=False).diagnostics
+        late = d["t"] >= 8.0
+        out[name] = (d["beta"][late].mean(), d["theta"][late].mean())
+    for k in range(2):
+        err = abs(out["coarse"][k] - out["fine"][k]) / 3
+        assert abs(out["flipped"][k] - out["fine"][k]) <= err, out
