@@ -150,6 +150,17 @@ def test_sweep_file_expands_points_and_axes(tmp_path):
     assert q.bisect.low == 0.1 and q.cluster.workers == 1
 
 
+def test_shared_relaxation_keeps_the_structured_mesh():
+    from vesifem.sweep.cases import relax_scene_dict
+
+    spec = SweepSpec.from_toml(ROOT / "demos" / "sweeps" / "paper.toml")
+    case = spec.scene_dict(spec.points()[0], 0.5)
+    assert case["model"]["flip_angle"] > 0
+    r = relax_scene_dict(case, {"dt": 0.02, "max_time": 1.0, "energy_rate": 1e-3,
+                                "every": 0.1})
+    assert r["model"]["flip_angle"] == 0.0 and r["model"]["ca"] == 0.0
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "demos" / "sweeps").glob("*.toml")),
                          ids=lambda p: p.name)
 def test_shipped_sweep_files_are_valid(path):

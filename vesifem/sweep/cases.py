@@ -45,8 +45,8 @@ ROW_COLUMNS = ["case", "group", "reduced_volume", "kind", "wall", "h0", "ca",
 
 def relax_scene_dict(scene: dict, relax: dict) -> dict:
     """The relaxation run of a case's scene (a dict of sections): Ca = 0, free space, the
-    relaxation integrator, area and volume restored after every step, no perturbation, stop
-    on the energy rate."""
+    relaxation integrator, area and volume restored after every step, no perturbation, no edge
+    flips, stop on the energy rate."""
     d = copy.deepcopy(scene)
     d["name"] = "relax"
     d["shape"].update(relax_time=0.0, perturbation=0.0)
@@ -55,7 +55,11 @@ def relax_scene_dict(scene: dict, relax: dict) -> dict:
                                           RELAX_AREA_RELAXATION))
     d["time"].update(integrator=RELAX_METHOD, dt=relax["dt"], end=relax["max_time"],
                      adaptive=False)
-    d["stop"]["energy_rate"] = relax["energy_rate"]
+    # the relaxed mesh keeps its structured connectivity: flips would make every case start
+    # on an irregular mesh (measured: t_tr -2 % at v = 0.63, Ca = 2, where 162 -> 642
+    # structured nodes move the demo's t_tr by 0.5 %); cases flip when their dynamics needs it
+    d["model"]["flip_angle"] = 0.0
+    d["stop"].update(energy_rate=relax["energy_rate"], after_transition=0.0)
     d["output"].update(every=relax["every"], checkpoint_every=relax["every"], vtu=False,
                        plots=False)
     return d
