@@ -60,7 +60,7 @@ def test_bisection_moves_up_from_a_failed_lower_end(parallel):
     above them is still bracketed; failures up to the threshold itself end as "failed" with
     the bracket (highest failure, lowest value above)."""
     for threshold in (0.07, 0.52):
-        br, n = _bisect(threshold, 0.02, 2.0, 0.05, log=True, parallel=parallel,
+        br, _ = _bisect(threshold, 0.02, 2.0, 0.05, log=True, parallel=parallel,
                         fails_below=0.06)
         assert br.status == "converged" and br.low < threshold < br.high, (threshold, br)
         assert br.high / br.low <= 1.05 * (1 + 1e-12)
