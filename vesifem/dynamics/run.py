@@ -345,13 +345,15 @@ class _Run:
         if n:
             self.flips += n
             reference_area = self.model.reference_area
-            c = self.stepper.corrections
+            lagged = self.model.preconditioner  # the saddle LU of the old connectivity: the
+            c = self.stepper.corrections          # same unknowns, still a good preconditioner
             if c.area0 is not None or c.volume0 is not None:
                 self.state = self.state.replace(
                     points=project_area_volume(P, tri, c.area0, c.volume0))
             self.rebuild(tri, self.state)
             self.make_stepper()
             self.model.reference_area = reference_area
+            self.model.preconditioner = lagged
         self.timing["remesh"] += time.perf_counter() - t0
 
     def flips_changed(self) -> bool:
