@@ -311,8 +311,8 @@ def test_failed_case_is_recorded_and_not_retried(tmp_path):
     from vesifem.sweep.driver import run_sweep
 
     p = tmp_path / "fail.toml"
-    p.write_text(QUICK.read_text().replace("[relax]", "[base.stop]\nmax_velocity = 1e-6\n\n"
-                                           "[relax]")
+    assert "[base.stop]\n" in QUICK.read_text()
+    p.write_text(QUICK.read_text().replace("[base.stop]\n", "[base.stop]\nmax_velocity = 1e-6\n")
                  .replace('scene = "../scenes/wall_shear.toml"',
                           f'scene = "{ROOT / "demos" / "scenes" / "wall_shear.toml"}"'))
     spec = SweepSpec.from_toml(p)
