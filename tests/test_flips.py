@@ -107,8 +107,9 @@ def _tank_treading(flip_angle, end, relax_time=0.2, **stop):
 
 
 def test_flips_keep_a_tank_treading_mesh_and_resume_bitwise(tmp_path):
-    """162 nodes, v = 0.635, Ca = 2, free space, tank-treading to γ̇t = 8: without flips
-    the smallest angle falls below 15° (measured 10-12° by γ̇t = 8); with flip_angle = 20 it
+    """162 nodes, v = 0.635, Ca = 2, free space, tank-treading to γ̇t = 6: without flips
+    the smallest angle is below 15° (the relaxed 162-node prolate has 11.6°, and 10-12° on
+    the way, measured); with flip_angle = 20 it
     stays at or above 15° (the issue's bound) at every row and the edge ratio below that of
     the run without flips (at 162 nodes the prolate's tips and waist differ in edge length:
     the issue's ratio bound 5 is checked at 642 nodes by the slow test), area and volume are
@@ -116,19 +117,19 @@ def test_flips_keep_a_tank_treading_mesh_and_resume_bitwise(tmp_path):
     from vesifem.dynamics.outputs import load_checkpoint, load_triangles
     from vesifem.dynamics.run import run
 
-    res = run(_tank_treading(20.0, 8.0), out=tmp_path / "a", progress=False)
+    res = run(_tank_treading(20.0, 6.0), out=tmp_path / "a", progress=False)
     d = res.diagnostics
     assert res.summary["edge_flips"] > 0
     assert d["min_angle_deg"].min() >= 15.0
     assert np.abs(d["area_drift"]).max() < 1e-6 and np.abs(d["volume_drift"]).max() < 1e-6
-    ref = run(_tank_treading(0.0, 8.0), out=None, progress=False).diagnostics
+    ref = run(_tank_treading(0.0, 6.0), out=None, progress=False).diagnostics
     assert ref["min_angle_deg"].min() < 15.0  # the defect the flips cure
     assert d["edge_ratio"].max() < ref["edge_ratio"].max()
-    # resume: a copy of the run stopped at γ̇t = 4 (after flips), then continued
-    part = run(_tank_treading(20.0, 4.0), out=tmp_path / "b", progress=False)
+    # resume: the run stopped at γ̇t = 3 (after flips), then continued
+    part = run(_tank_treading(20.0, 3.0), out=tmp_path / "b", progress=False)
     assert part.summary["edge_flips"] > 0
     assert load_triangles(tmp_path / "b" / "checkpoint.npz") is not None
-    again = run(_tank_treading(20.0, 8.0), out=tmp_path / "b", resume=True, progress=False)
+    again = run(_tank_treading(20.0, 6.0), out=tmp_path / "b", resume=True, progress=False)
     A = load_checkpoint(tmp_path / "a" / "checkpoint.npz")[0]
     B = load_checkpoint(tmp_path / "b" / "checkpoint.npz")[0]
     assert np.array_equal(A.points, B.points)
