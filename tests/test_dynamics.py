@@ -183,6 +183,10 @@ def test_run_writes_outputs(tmp_path):
         assert np.abs(vf.tension - pd["tension"]).max() < 1e-5 * np.abs(vf.tension).max()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "completed" and "dolfinx" in summary["versions"]
+    assert summary["stopped_by"] == "end" and summary["edge_flips"] == 0
+    # 10 semi-implicit solves, each preconditioned: at least one iteration and one LU
+    assert summary["solver"]["gmres_iterations"] >= 10
+    assert 1 <= summary["solver"]["factorisations"] <= 10
     assert (tmp_path / "beta.png").exists() and (tmp_path / "final.vtu").exists()
     assert res.state.step == 10
 

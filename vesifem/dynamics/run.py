@@ -251,6 +251,7 @@ class _Run:
         self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0, "remesh": 0.0}
         self.initial_triangles = mesh.triangles
         self.flips = 0  # edge flips made by this process
+        self.krylov_iterations = 0  # GMRES iterations of this process's accepted steps
         self.writer: Writer | None = None
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
         self.last_dt = 0.0
@@ -447,6 +448,7 @@ class _Run:
                 before = self.state
                 self.state, info, attempts = plan.advance(self.stepper, self.state)
                 self.last_dt = self.state.t - before.t
+                self.krylov_iterations += int(info.gmres_iterations)
                 self.flip_edges()
                 self.rejected += sum(a.outcome != "accepted" for a in attempts)
                 beta = measures(self.op.surface_points(self.state.points),
@@ -523,6 +525,10 @@ class _Run:
         s["transition_time"] = transition_time(t_end, beta) if t_end.size > 1 else None
         s["steps"] = int(st.step) if st is not None else 0
         s["edge_flips"] = self.flips  # made by this process
+        model = getattr(self, "model", None)
+        s["solver"] = {"gmres_iterations": self.krylov_iterations,  # this process, accepted
+                       "factorisations": (model.preconditioner.factorisations
+                                          if model is not None else 0)}
         s["t_final"] = float(st.t * self.plan.time_scale) if st is not None else 0.0
         s["wall_seconds"] = time.perf_counter() - self.t_start
         s["wall_seconds_total"] = self.earlier_seconds + s["wall_seconds"]
