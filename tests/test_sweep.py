@@ -255,9 +255,20 @@ def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
     spec, out = quick_sweep
     before = (out / "results.csv").read_text()
     stamps = {p: p.stat().st_mtime_ns for p in (out / "cases").glob("*/summary.json")}
+    # a sweep stored before a scene key existed (here: flip_angle) is the same sweep
+    stored = json.loads((out / "sweep.json").read_text())
+    del stored["base"]["model"]["flip_angle"]
+    (out / "sweep.json").write_text(json.dumps(stored))
     run_sweep(spec, out, progress=False)
     assert (out / "results.csv").read_text() == before
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert "flip_angle" in json.loads((out / "sweep.json").read_text())["base"]["model"]
+    # a different value is another sweep
+    stored["base"]["model"]["flip_angle"] = 25.0
+    (out / "sweep.json").write_text(json.dumps(stored))
+    with pytest.raises(SweepError, match="another sweep"):
+        run_sweep(spec, out, progress=False)
+    (out / "sweep.json").write_text(json.dumps(spec.to_dict(), sort_keys=True, default=list))
 
 
 def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):

@@ -226,16 +226,34 @@ def run_sweep(spec: SweepSpec, out, scheduler: str | None = None,
 
 
 def _check_directory(spec: SweepSpec, out: Path) -> None:
-    """Store the sweep in ``out`` or check that it is the one stored there."""
+    """Store the sweep in ``out`` or check that it is the one stored there (a sweep stored
+    before a scene key was added to vesifem is the same sweep if that key has its default)."""
     import json
 
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "sweep.json"
     mine = json.dumps(spec.to_dict(), sort_keys=True, default=list)
     if stored.exists() and stored.read_text() != mine:
-        raise SweepError(f"{out} holds another sweep (sweep.json differs); use a new --out "
-                         "directory")
+        old = _with_scene_defaults(json.loads(stored.read_text()))
+        if json.dumps(old, sort_keys=True, default=list) != mine:
+            raise SweepError(f"{out} holds another sweep (sweep.json differs); use a new "
+                             "--out directory")
     atomic_write(stored, mine)
+
+
+def _with_scene_defaults(sweep: dict) -> dict:
+    """A stored sweep's dict with the scene keys its base lacks set to their defaults."""
+    import json
+
+    from vesifem.dynamics.scene import Scene
+
+    defaults = json.loads(json.dumps(Scene().to_dict(), default=list))
+    base = sweep.get("base", {})
+    for sec, values in defaults.items():
+        if isinstance(values, dict) and isinstance(base.get(sec), dict):
+            for key, value in values.items():
+                base[sec].setdefault(key, value)
+    return sweep
 
 
 def _progress(total: int, enabled: bool, name: str):
