@@ -243,6 +243,22 @@ def test_vesicle_approaching_the_wall_stops_at_min_gap(tmp_path):
     assert 0.1 <= gap < 0.12  # released at ≈ 0.15; stopped one step before crossing 0.1
 
 
+def test_a_signal_inside_a_compiled_callback_is_still_an_interruption():
+    """SIGTERM while numba unpickles a cached kernel arrives as numba's SystemError raised
+    from our Interrupted (seen under load): it is the fault "interrupted", not a traceback."""
+    from vesifem.dynamics.monitor import Interrupted, as_fault
+
+    try:
+        try:
+            raise Interrupted("signal 15")
+        except Interrupted as inner:
+            raise SystemError("returned a result with an exception set") from inner
+    except SystemError as exc:
+        fault = as_fault(exc, 1.5)
+    assert fault is not None and fault.reason == "interrupted" and fault.t == 1.5
+    assert as_fault(SystemError("unrelated"), 0.0) is None  # a real bug still propagates
+
+
 def test_sigterm_interrupts_and_resume_finishes_identically(tmp_path):
     s = write_scene(tmp_path / "s.toml", end=2.0, every=0.1, ckpt=0.2)
     ref = tmp_path / "ref"

@@ -68,15 +68,30 @@ _FAULTS: tuple[tuple[type[BaseException], str], ...] = (
 
 def as_fault(exc: BaseException, t: float) -> SimulationError | None:
     """The :class:`SimulationError` an anticipated exception raised during a step stands for
-    (None for anything else: a programming error, which propagates with its traceback)."""
-    if isinstance(exc, SimulationError):
-        return exc
-    for typ, reason in _FAULTS:
-        if isinstance(exc, typ):
-            what = {"interrupted": "interrupted by a signal",
-                    "memory": "out of memory"}.get(reason, str(exc) or type(exc).__name__)
-            return SimulationError(reason, what, t)
+    (None for anything else: a programming error, which propagates with its traceback).
+
+    The exception's causes count too: a signal that arrives while a compiled library calls
+    back into Python (numba loading a cached kernel) surfaces as that library's SystemError
+    raised *from* :class:`Interrupted`."""
+    for link in _chain(exc):
+        if isinstance(link, SimulationError):
+            return link
+        for typ, reason in _FAULTS:
+            if isinstance(link, typ):
+                what = {"interrupted": "interrupted by a signal",
+                        "memory": "out of memory"}.get(reason, str(link) or type(link).__name__)
+                return SimulationError(reason, what, t)
     return None
+
+
+def _chain(exc: BaseException):
+    """``exc`` and the exceptions it was raised from or during, innermost last."""
+    seen: set[int] = set()
+    link: BaseException | None = exc
+    while link is not None and id(link) not in seen:
+        seen.add(id(link))
+        yield link
+        link = link.__cause__ or (None if link.__suppress_context__ else link.__context__)
 
 
 def mesh_quality(P: np.ndarray, corners: np.ndarray) -> tuple[float, float]:
