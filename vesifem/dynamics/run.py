@@ -346,8 +346,10 @@ class _Run:
         if n:
             self.flips += n
             reference_area = self.model.reference_area
-            lagged = self.model.preconditioner  # the saddle LU of the old connectivity: the
-            c = self.stepper.corrections          # same unknowns, still a good preconditioner
+            # the saddle LU of the old connectivity has the same unknowns: still a good
+            # preconditioner, kept instead of refactorising at every flip
+            lagged = self.model.preconditioner
+            c = self.stepper.corrections
             if c.area0 is not None or c.volume0 is not None:
                 self.state = self.state.replace(
                     points=project_area_volume(P, tri, c.area0, c.volume0))
