@@ -137,12 +137,13 @@ def _tank_treading(level, ca, wall, flip_angle, end):
 def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     """Mesh quality over γ̇t = 40 of tank-treading (v = 0.635 prolate, 642 nodes,
     fem-p1-lumped, regularize = 2, flip_angle = 20): the issue's smallest-angle bound, >= 15°
-    at every row (measured 21-25° at Ca = 2 in free space), area and volume kept. Without
-    flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
+    at every row (Ca = 2, free space: met; 21-25° at the rows printed every 3 γ̇t), area and
+    volume kept. Without flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10
+    (measured).
 
     Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5; flips
-    fix angles, not edge lengths, and the ratio measured 3.6-5.8 with a maximum of 8.0 (Ca = 2,
-    free space; the other five cases not measured yet). Bound: 10."""
+    fix angles, not edge lengths: the ratio was 3.6-5.8 at the rows printed every 3 γ̇t and
+    8.04 at its maximum (Ca = 2, free space; the other five cases not run yet). Bound: 10."""
     res = run(_tank_treading(3, ca, wall, 20.0, 40.0), out=tmp_path, progress=False)
     d = res.diagnostics
     assert res.summary["status"] == "completed"

@@ -21,7 +21,7 @@ Example (demos/scenes/wall_shear.toml)::
     volume_constraint = false  # or: the volume as a constraint of the solve (a pressure)
     regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off;
                              # regularize × dt (the fraction moved per step) must be <= 0.5
-    flip_angle = 30.0        # after an accepted step whose smallest triangle angle (degrees)
+    flip_angle = 20.0        # after an accepted step whose smallest triangle angle (degrees)
                              # is below this, flip the non-Delaunay edges (P1 operators;
                              # vesifem.geometry.flips), 0 = off
 
