@@ -73,6 +73,32 @@ def test_gmsh_ellipsoid(order):
         assert 0.6 * 0.3 < h < 1.4 * 0.3
 
 
+@pytest.mark.parametrize("order", [1, 2])
+def test_gmsh_coarse_elongated_mesh_is_oriented_outward(order):
+    """42 vertices on the prolate spheroid of v = 0.635: the triangles are large enough that
+    the plane of some of them leaves the centre on their outer side, so orientation must come
+    from the whole surface (positive enclosed volume), not triangle by triangle. SurfaceMesh
+    refuses an inconsistently oriented mesh."""
+    from vesifem.analysis.bending import gmsh_meshes
+    from vesifem.geometry import spheroid_for_reduced_volume
+
+    a, _, c = spheroid_for_reduced_volume(0.635, "prolate")
+    m = gmsh_meshes([a, a, c], 1, order=order)  # the P2 mesh of 162 nodes of the benchmarks
+    assert m.vertex_indices().size < 60
+    assert m.signed_volume() > 0
+    assert m.topology.euler_characteristic() == 2
+
+
+@pytest.mark.parametrize("level", [2, 3, 4])
+def test_gmsh_family_matches_the_structured_vertex_counts(level):
+    from vesifem.analysis.bending import gmsh_meshes, structured_vertex_count
+
+    m = gmsh_meshes([1.2, 1.2, 0.7], level)
+    target = structured_vertex_count(level)
+    assert abs(m.vertex_indices().size / target - 1) <= 0.04
+    assert m.signed_volume() > 0
+
+
 def test_gmsh_bad_input():
     with pytest.raises(ValueError, match="axes"):
         gmsh_ellipsoid([1.0, -1.0, 1.0], 0.2)

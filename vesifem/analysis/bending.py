@@ -1,9 +1,16 @@
 """Accuracy of the bending operators on spheroids, ellipsoids and spheres.
 
-One function, :func:`operator_errors`, measures every operator on the same family of meshes
-(the icosahedron Loop-subdivided l times, nodes on the unit sphere, mapped affinely onto the
-ellipsoid; P2 meshes add edge nodes lifted radially onto it), so that tests, the work-precision
-demo and benchmarks share one definition of each error:
+One function, :func:`operator_errors`, measures every operator on a family of meshes, so that
+tests, the work-precision demo and benchmarks share one definition of each error. Two families:
+
+* :func:`ellipsoid_meshes` ("structured"): the icosahedron Loop-subdivided l times, nodes on the
+  unit sphere, mapped affinely onto the ellipsoid (valence 6 except at 12 vertices); P2 meshes
+  add edge nodes lifted radially onto it;
+* :func:`gmsh_meshes` ("gmsh", unstructured): gmsh's Frontal-Delaunay triangulation of the
+  ellipsoid at the element size that gives the same number of vertices as level l of the
+  structured family (within a few per cent), the mesh a user gets from the scenes' gmsh shapes.
+
+The errors:
 
 * ``force_l2``, ``force_max``: relative nodal errors of the force density f (values at the
   surface nodes; for Loop L times its coefficients);
@@ -21,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vesifem.geometry import project_to_ellipsoid, scale_to_ellipsoid, to_order2
+from vesifem.geometry.gmsh_mesh import gmsh_ellipsoid
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 from vesifem.io.tables import median_time
 from vesifem.loop import subdivision_sphere
@@ -40,6 +48,32 @@ def ellipsoid_meshes(axes, level: int, order: int = 1) -> SurfaceMesh:
     return m
 
 
+def structured_vertex_count(level: int) -> int:
+    """Vertices of level ``level`` of the structured family: 10·4^l + 2."""
+    return 10 * 4**level + 2
+
+
+def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4) -> SurfaceMesh:
+    """The unstructured (gmsh) family: about as many vertices as ``ellipsoid_meshes(axes,
+    level)``, within 4 % (the element size is corrected by the square root of the vertex-count
+    ratio, at most ``tries`` meshings); ``order=2`` adds gmsh's curved edge nodes."""
+    axes = np.asarray(axes, dtype=np.float64)
+    target = structured_vertex_count(level)
+    area = float(scale_to_ellipsoid(subdivision_sphere(3), axes).triangle_areas().sum())
+    size = float(np.sqrt(2.0 * area / (np.sqrt(3.0) * target)))
+    for _ in range(tries):
+        m = gmsh_ellipsoid(axes, size, order=order)
+        nv = m.vertex_indices().size
+        if abs(nv / target - 1.0) <= 0.04:
+            break
+        size *= float(np.sqrt(nv / target))
+    return m
+
+
+#: the mesh families by name, as (axes, level, order) -> SurfaceMesh
+MESH_FAMILIES = {"structured": ellipsoid_meshes, "gmsh": gmsh_meshes}
+
+
 @dataclass
 class ErrorRow:
     operator: str
@@ -57,7 +91,8 @@ class ErrorRow:
 
 
 def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None,
-                    velocity: bool = True, repeat: int = 3) -> list[ErrorRow]:
+                    velocity: bool = True, repeat: int = 3,
+                    family=ellipsoid_meshes) -> list[ErrorRow]:
     """Errors and run times of operator ``name`` at the given levels.
 
     Args:
@@ -68,11 +103,12 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
         exact_energy: the exact energy, or None.
         velocity: also compute ``velocity_l2`` (one single-layer apply per mesh).
         repeat: timing repeats of the force evaluation (median; JIT excluded).
+        family: the mesh family, (axes, level, order) -> SurfaceMesh (:data:`MESH_FAMILIES`).
     """
     rows = []
     for level in levels:
         order = operator_traits(name).mesh_order
-        m = ellipsoid_meshes(axes, level - (P2_LEVEL_SHIFT if order == 2 else 0), order)
+        m = family(axes, level - (P2_LEVEL_SHIFT if order == 2 else 0), order)
         t0 = time.perf_counter()
         op = make_operator(name, m)
         P = np.asarray(m.points)

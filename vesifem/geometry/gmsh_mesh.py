@@ -91,14 +91,12 @@ def gmsh_ellipsoid(axes, size: float, order: int = 1, center=(0.0, 0.0, 0.0),
     remap[order_nodes] = np.arange(order_nodes.size)
     tri = remap[tri_rows]
     pts = project_to_ellipsoid(xyz[order_nodes], a) + np.asarray(center, dtype=np.float64)
-    pc = pts[tri[:, :3]]
-    signed = np.einsum("ij,ij->i", pc[:, 0] - np.asarray(center),
-                       np.cross(pc[:, 1] - pc[:, 0], pc[:, 2] - pc[:, 0]))
-    flip = signed < 0
-    if order == 1:
-        tri[flip] = tri[flip][:, [0, 2, 1]]
-    else:
-        tri[flip] = tri[flip][:, [0, 2, 1, 5, 4, 3]]
+    # gmsh orients the triangles of one surface consistently; turn them all outward if the
+    # enclosed volume comes out negative (a per-triangle test, such as the sign of
+    # (x0 - centre)·n, is wrong for the large triangles of a coarse elongated mesh)
+    pc = pts[tri[:, :3]] - np.asarray(center)
+    if np.einsum("ij,ij->", pc[:, 0], np.cross(pc[:, 1], pc[:, 2])) < 0:
+        tri = tri[:, [0, 2, 1]] if order == 1 else tri[:, [0, 2, 1, 5, 4, 3]]
     logger.debug("gmsh ellipsoid axes=%s size=%g order=%d: %d nodes, %d triangles",
                  a, size, order, pts.shape[0], tri.shape[0])
     return SurfaceMesh(pts, tri)
