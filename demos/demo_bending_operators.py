@@ -34,8 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vesifem.analysis.bending import (MESH_FAMILIES, ellipsoid_meshes, loop_force_on,
-                                     operator_errors)
+from vesifem.analysis.bending import MESH_FAMILIES, ellipsoid_meshes, loop_force_on, operator_errors
 from vesifem.geometry import spheroid_for_reduced_volume
 from vesifem.geometry.spheroid import spheroid_bending_force, spheroid_energy
 from vesifem.io.tables import write_csv
