@@ -173,6 +173,26 @@ def test_wall_contact_raises():
         single_layer(m.with_points(np.asarray(m.points) + [0, 0.5, 0]), wall=True)
 
 
+def test_loop_wall_contact_is_decided_by_the_limit_surface():
+    """Loop's control points lie outside the limit surface: a control net that dips below the
+    wall while every limit point lies above it is no contact (a coarse prolate run was ended
+    with its limit surface 0.37 above the wall); a limit point below it is."""
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    m = subdivision_sphere(2)
+    op = make_operator("loop", m)
+    X = op.fit_control_points(np.asarray(m.points))
+    gap = 0.5 * (np.linalg.norm(X, axis=1).max() - 1.0)  # between net and limit surface
+    assert gap > 0
+    lift = 1.0 + gap  # lowest limit point at y = gap > 0, lowest control point below 0
+    Xs = X + [0.0, lift, 0.0]
+    assert Xs[:, 1].min() < 0 < op.surface_points(Xs)[:, 1].min()
+    op.bem_surface().single_layer(Xs, wall=True)
+    with pytest.raises(WallContactError, match="below the wall"):
+        op.bem_surface().single_layer(X + [0.0, 0.5, 0.0], wall=True)
+
+
 # -- a rigid sphere near the wall ----------------------------------------------------------
 
 

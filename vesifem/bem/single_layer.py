@@ -148,10 +148,13 @@ class SingleLayer:
         self.data = surface._data_fn(points)
         self.targets = np.ascontiguousarray(surface._targets_fn(points))
         if self.wall:
-            low = float(min(self.targets[:, WALL_AXIS].min(), points[:, WALL_AXIS].min()))
+            # the surface points (collocation targets) decide: for Loop the ``points`` are
+            # control points off the surface, which may lie below the wall while the limit
+            # surface does not (the net sticks out at a coarse prolate tip)
+            low = float(self.targets[:, WALL_AXIS].min())
             if low <= 0.0:
                 raise WallContactError(
-                    f"a node lies on or below the wall y = 0 (lowest y = {low:.4g})")
+                    f"a surface point lies on or below the wall y = 0 (lowest y = {low:.4g})")
         o = options
         t0 = time.perf_counter()
         fp, fw = triangle_quadrature(o.far_degree)
