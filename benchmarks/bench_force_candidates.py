@@ -32,8 +32,12 @@ import scipy.sparse.linalg as sla
 from vesifem.analysis.bending import MESH_FAMILIES, P2_LEVEL_SHIFT
 from vesifem.geometry import spheroid_for_reduced_volume
 from vesifem.geometry.mesh import edge_node_parents
-from vesifem.geometry.spheroid import (spheroid_angles, spheroid_bending_force,
-                                       spheroid_curvatures, spheroid_normal)
+from vesifem.geometry.spheroid import (
+    spheroid_angles,
+    spheroid_bending_force,
+    spheroid_curvatures,
+    spheroid_normal,
+)
 from vesifem.io.tables import write_csv
 from vesifem.operators import make_operator
 

@@ -33,6 +33,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from vesifem import linalg
+from vesifem.geometry.measures import area_volume_with_gradients
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
 
@@ -188,6 +189,22 @@ class SurfaceOperator(abc.ABC):
     def surface_points(self, points) -> np.ndarray:
         """Positions on the surface of the nodal values (the nodes themselves for FE)."""
         return self._check(points)
+
+    def conserved_measures(self, points) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """(A, V, ∂A/∂points, ∂V/∂points (N, 3)): the total area and the enclosed volume that
+        the dynamics conserves, and their gradients with respect to the operator's points.
+
+        The area must be the one that the tension constrains (the sum of the tension mass
+        matrix): the area relaxation of the solve and the post-step restoration then drive
+        the same quantity. For the finite-element operators that is the area of the (flat or
+        curved) triangles through the nodes; Loop overrides it with its limit surface's. The
+        volume is that of the triangles through :meth:`surface_points`, the one the solve's
+        volume constraint uses.
+        """
+        A, V, gA, gV = area_volume_with_gradients(self.surface_points(points),
+                                                  self.mesh.triangles)
+        L = self.values_matrix()
+        return A, V, np.asarray(L.T @ gA), np.asarray(L.T @ gV)
 
     def fit_control_points(self, surface_points) -> np.ndarray:
         """Inverse of :meth:`surface_points` (identity for FE operators)."""

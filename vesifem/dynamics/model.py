@@ -36,14 +36,12 @@ from vesifem import linalg
 from vesifem.bem import BemOptions
 from vesifem.bem.backends import SingleLayerOperator, make_single_layer
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
-from vesifem.dynamics.regularize import area_volume_gradients, flat_triangles
 from vesifem.dynamics.semi_implicit import (
     LaggedFactorisation,
     SaddleSystem,
     dense_lu,
     near_field_lu,
 )
-from vesifem.geometry import area_volume
 from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 
 logger = logging.getLogger(__name__)
@@ -177,18 +175,15 @@ class VesicleModel:
                                                                           np.ndarray]:
         """The constraint matrix C (n_c, 3N) and its targets r (n_c,): C v = r. C is the
         surface divergence D (n_t rows) and, with the volume constraint, one more row
-        ∂V/∂X (V: the volume of the flat or curved triangles through the surface points)."""
+        ∂V/∂X (V: the operator's conserved volume,
+        :meth:`~vesifem.operators.SurfaceOperator.conserved_measures`)."""
         D = state.divergence.tocsr()
         r = self.area_rhs(X)
         if not self.volume_constraint:
             return D, r
-        P = self.op.surface_points(X)
-        tri = self.op.mesh.triangles
-        V = area_volume(P, tri)[1]
+        _, V, _, gX = self.op.conserved_measures(X)
         if self.reference_volume is None:
             self.reference_volume = V
-        gP = area_volume_gradients(P, flat_triangles(tri))[1]
-        gX = np.asarray(self.op.values_matrix().T @ gP)
         rV = self.area_relaxation * (self.reference_volume - V)
         return (sp.vstack([D, sp.csr_matrix(gX.reshape(1, -1))], format="csr"),
                 np.concatenate([r, [rV]]))

@@ -113,6 +113,12 @@ def face_normals(P: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
 
 
+def conserved_measure(op):
+    """surface points -> (area, volume) conserved by operator ``op``
+    (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures` at the fitted points)."""
+    return lambda P: op.conserved_measures(op.fit_control_points(P))[:2]
+
+
 class Monitor:
     """Checks the invariants of :data:`REASONS` on the surface points after every step.
 
@@ -122,16 +128,19 @@ class Monitor:
         triangles: (T, 3) or (T, 6) triangles of the surface mesh.
         area0, volume0: the reference area and volume.
         normals0: (T, 3) face normals of the reference orientation.
+        measure: surface points (N, 3) -> (area, volume) whose drifts are checked (default:
+            those of the triangles; a run passes its operator's conserved measures).
     """
 
     def __init__(self, stop: StopSpec, wall: bool, triangles: np.ndarray, area0: float,
-                 volume0: float, normals0: np.ndarray):
+                 volume0: float, normals0: np.ndarray, measure=None):
         self.stop = stop
         self.wall = wall
         self.triangles = np.asarray(triangles)
         self.corners = self.triangles[:, :3]
         self.area0, self.volume0 = area0, volume0
         self.normals = normals0
+        self.measure = measure or (lambda P: area_volume(P, self.triangles))
 
     def check_points(self, P: np.ndarray, t: float, vmax: float) -> None:
         """Finite, no blow-up, no inverted triangle (against the last accepted state), above
@@ -159,7 +168,7 @@ class Monitor:
 
     def drifts(self, P: np.ndarray, t: float) -> tuple[float, float]:
         """Relative area and volume drifts; a fault beyond the tolerances."""
-        area, volume = area_volume(P, self.triangles)
+        area, volume = self.measure(P)
         da, dv = area / self.area0 - 1, volume / self.volume0 - 1
         st = self.stop
         if not (abs(da) <= st.area_tol):

@@ -16,7 +16,7 @@ import numpy as np
 from vesifem.conventions import WALL_AXIS
 from vesifem.dynamics.integrators import integrator
 from vesifem.dynamics.model import VesicleModel
-from vesifem.dynamics.monitor import Monitor, SimulationError, face_normals
+from vesifem.dynamics.monitor import Monitor, SimulationError, conserved_measure, face_normals
 from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
 from vesifem.dynamics.stepper import Corrections, Stepper
@@ -234,7 +234,8 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     fault checks (not recorded).
 
     Whatever the scene's drift settings, the relaxation keeps the reduced volume: the total
-    area and the volume are restored after every step (:func:`project_area_volume`) and the
+    area and the volume are restored after every step
+    (:func:`~vesifem.dynamics.regularize.restore_area_volume`) and the
     tension solve relaxes the area at the scene's rate or :data:`RELAX_AREA_RELAXATION`.
 
     Raises:
@@ -246,9 +247,9 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     kwargs = dict(model_kwargs, area_relaxation=max(m.area_relaxation, RELAX_AREA_RELAXATION))
     model = VesicleModel(op, wall=False, shear_rate=0.0, **kwargs)
     P = op.surface_points(X)
-    area0, volume0 = area_volume(P, op.mesh.triangles)
+    area0, volume0 = op.conserved_measures(X)[:2]
     monitor = Monitor(scene.stop, False, op.mesh.triangles, area0, volume0,
-                      face_normals(P, np.asarray(op.mesh.corners)))
+                      face_normals(P, np.asarray(op.mesh.corners)), conserved_measure(op))
     ts = m.kappa / m.viscosity
     corrections = Corrections(m.regularize * ts, area0, volume0)
     stepper = Stepper(model, RELAX_METHOD, corrections, monitor, ts)

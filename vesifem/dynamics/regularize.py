@@ -8,9 +8,12 @@
   at second order; tests check area, volume and shape measures). Flat meshes only in scenes:
   on 6-node meshes the vertices move at the accuracy of the vertex mesh, which would spoil the
   P2 geometry (measured), so scenes refuse it for fem-p2.
-* :func:`project_area_volume` restores the total area and/or the enclosed volume exactly (to
-  1e-12): the smallest displacement of the surface points onto {A = A0, V = V0}, by Newton
-  steps along the area and volume gradients. The drift it removes is the discretisation error
+* :func:`restore_area_volume` restores the total area and/or the enclosed volume exactly (to
+  1e-12): the smallest displacement of the points onto {A = A0, V = V0}, by Newton steps
+  along the area and volume gradients, for the area and volume that the operator conserves
+  (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`: for Loop the limit
+  surface's area, which its tension constrains; :func:`project_area_volume` is the geometric
+  case of surface points). The drift it removes is the discretisation error
   of the inextensibility and incompressibility constraints (first order in dt for the area,
   the collocated single layer's spatial error for the volume); left alone, the total area
   settles at an offset of (drift rate)/α under the area relaxation of the tension solve
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vesifem.geometry.measures import area_volume_with_gradients
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
 
@@ -94,57 +98,29 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     return Y
 
 
-def flat_triangles(triangles: np.ndarray) -> np.ndarray:
-    """(T', 3) flat triangles through the nodes: the triangles themselves (3-node), or each
-    6-node triangle split at its edge nodes into four."""
-    tri = np.asarray(triangles)
-    if tri.shape[1] == 3:
-        return tri
-    return np.concatenate([tri[:, [0, 3, 5]], tri[:, [3, 1, 4]], tri[:, [5, 4, 2]],
-                           tri[:, [3, 4, 5]]])
+def restore_area_volume(X: np.ndarray, measure, area0: float | None, volume0: float | None,
+                        rtol: float = 1e-12, max_iterations: int = 15,
+                        metric=None) -> np.ndarray:
+    """The points moved by the smallest displacement that restores the total area (if
+    ``area0`` is given) and the enclosed volume (if ``volume0`` is given).
 
-
-def area_volume_gradients(P: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """∂A/∂P and ∂V/∂P (N, 3) of the flat triangulation ``flat`` (T, 3) through points P:
-    ∂a/∂p0 = ½ (p1 - p2) × n̂ and ∂V/∂p0 = (p1 × p2)/6 per triangle, cyclically."""
-    p0, p1, p2 = P[flat[:, 0]], P[flat[:, 1]], P[flat[:, 2]]
-    n = np.cross(p1 - p0, p2 - p0)
-    nh = n / np.linalg.norm(n, axis=1)[:, None]
-    gA = np.zeros_like(P)
-    gV = np.zeros_like(P)
-    for k, (a, b, c) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
-        np.add.at(gA, flat[:, k], 0.5 * np.cross(b - c, nh))
-        np.add.at(gV, flat[:, k], np.cross(b, c) / 6.0)
-    return gA, gV
-
-
-def project_area_volume(P: np.ndarray, triangles: np.ndarray, area0: float | None,
-                        volume0: float | None, rtol: float = 1e-12,
-                        max_iterations: int = 15) -> np.ndarray:
-    """The surface points moved by the smallest displacement that restores the total area
-    (if ``area0`` is given) and the enclosed volume (if ``volume0`` is given).
-
-    Newton steps δP = Σ_c λ_c g_c along the gradients g_c of the constraints, with the
-    (at most 2 × 2) system (g_c·g_d) λ = r for the residuals r = (A0 - A, V0 - V); A and V
-    are measured on the actual (flat or curved) triangles, the gradients on
-    :func:`flat_triangles` (exact for flat meshes, a close approximation for 6-node ones, where
-    the iteration then converges linearly).
+    Newton steps δX = Σ_c λ_c g_c along the gradients g_c of the constraints, with the
+    (at most 2 × 2) system (g_c·g_d) λ = r for the residuals r = (A0 - A, V0 - V). With
+    approximate gradients (6-node meshes: those of the flat sub-triangles) the iteration
+    converges linearly instead of quadratically.
 
     Args:
-        P: (N, 3) surface points.
-        triangles: (T, 3) or (T, 6).
+        X: (N, 3) points.
+        measure: X -> (A, V, ∂A/∂X (N, 3), ∂V/∂X (N, 3)), e.g. an operator's
+            :meth:`~vesifem.operators.SurfaceOperator.conserved_measures`.
         area0, volume0: the targets (None: that constraint is not imposed).
         rtol: stop when every relative residual is below it.
         max_iterations: Newton steps at most.
     """
-    from vesifem.geometry import area_volume
-
-    P = np.array(P, dtype=np.float64)
-    flat = flat_triangles(triangles)
+    X = np.array(X, dtype=np.float64)
     for _ in range(max_iterations):
-        A, V = area_volume(P, triangles)
+        A, V, gA, gV = measure(X)
         res, grads, scale = [], [], []
-        gA, gV = area_volume_gradients(P, flat)
         if area0 is not None:
             res.append(area0 - A)
             grads.append(gA)
@@ -155,7 +131,18 @@ def project_area_volume(P: np.ndarray, triangles: np.ndarray, area0: float | Non
             scale.append(volume0)
         if not res or max(abs(r) / s for r, s in zip(res, scale)) < rtol:
             break
-        Gm = np.array([[np.vdot(a, b) for b in grads] for a in grads])
+        dirs = [metric(g) for g in grads] if metric is not None else grads
+        Gm = np.array([[np.vdot(a, b) for b in dirs] for a in grads])
         lam = np.linalg.solve(Gm, np.array(res))
-        P = P + sum(lc * g for lc, g in zip(lam, grads))
-    return P
+        X = X + sum(lc * d for lc, d in zip(lam, dirs))
+    return X
+
+
+def project_area_volume(P: np.ndarray, triangles: np.ndarray, area0: float | None,
+                        volume0: float | None, rtol: float = 1e-12,
+                        max_iterations: int = 15) -> np.ndarray:
+    """:func:`restore_area_volume` of the surface points P (N, 3) on ``triangles`` (T, 3) or
+    (T, 6), with their geometric area and volume
+    (:func:`~vesifem.geometry.measures.area_volume_with_gradients`)."""
+    return restore_area_volume(P, lambda Q: area_volume_with_gradients(Q, triangles), area0,
+                               volume0, rtol, max_iterations)

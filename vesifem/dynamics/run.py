@@ -41,6 +41,7 @@ from vesifem.dynamics.monitor import (
     Monitor,
     SimulationError,
     as_fault,
+    conserved_measure,
     face_normals,
     mesh_quality,
 )
@@ -210,7 +211,8 @@ def _initial_state(scene: Scene, mesh: SurfaceMesh,
     check_placement(P0, scene)
     s0 = measures(P0, mesh.triangles)
     state = VesicleState(op.fit_control_points(P0), np.zeros(op.tension_nodes.size), 0.0, 0)
-    return state, History(s0.area, s0.volume, s0.height, 0.0, np.nan, np.nan)
+    area0, volume0 = op.conserved_measures(state.points)[:2]
+    return state, History(area0, volume0, s0.height, 0.0, np.nan, np.nan)
 
 
 def _point_data(op: SurfaceOperator, vf: VelocityField) -> dict:
@@ -317,7 +319,8 @@ class _Run:
         self.model.reference_volume = h.volume0
         P = self.op.surface_points(self.state.points)
         monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, h.area0, h.volume0,
-                          face_normals(P, np.asarray(self.mesh.corners)))
+                          face_normals(P, np.asarray(self.mesh.corners)),
+                          conserved_measure(self.op))
         corrections = Corrections(m.regularize * self.plan.time_scale,
                                   h.area0 if m.area_correction else None,
                                   h.volume0 if m.volume_correction else None)

@@ -23,7 +23,7 @@ from vesifem.dynamics.integrators import StepInfo, StepOptions, integrator
 from vesifem.dynamics.integrators import step as integrate
 from vesifem.dynamics.model import VesicleModel
 from vesifem.dynamics.monitor import Monitor, SimulationError, as_fault
-from vesifem.dynamics.regularize import project_area_volume, tangential_smoothing
+from vesifem.dynamics.regularize import restore_area_volume, tangential_smoothing
 from vesifem.dynamics.state import VesicleState
 
 
@@ -35,8 +35,9 @@ class Corrections:
         smoothing: tangential smoothing rate per simulation time: a step of dt moves the
             fraction β = smoothing × dt of the umbrella vector (0: off).
         area0: the total area to restore (None: off).
-        volume0: the volume to restore (None: off); both by
-            :func:`~vesifem.dynamics.regularize.project_area_volume`.
+        volume0: the volume to restore (None: off); both those of the operator
+            (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`), by
+            :func:`~vesifem.dynamics.regularize.restore_area_volume`.
     """
 
     smoothing: float = 0.0
@@ -78,8 +79,7 @@ class Stepper:
         if c.smoothing > 0:
             X = tangential_smoothing(op.mesh, X, c.smoothing * dt, surface=op.surface_points(X))
         if c.area0 is not None or c.volume0 is not None:
-            P = project_area_volume(op.surface_points(X), op.mesh.triangles, c.area0, c.volume0)
-            X = op.fit_control_points(P)
+            X = restore_area_volume(X, op.conserved_measures, c.area0, c.volume0)
         return X
 
     def advance(self, state: VesicleState, dt: float) -> tuple[VesicleState, StepInfo]:

@@ -104,6 +104,37 @@ def area_volume(points: np.ndarray, triangles: np.ndarray) -> tuple[float, float
     return a, v
 
 
+def flat_triangles(triangles: np.ndarray) -> np.ndarray:
+    """(T', 3) flat triangles through the nodes: the triangles themselves (3-node), or each
+    6-node triangle split at its edge nodes into four."""
+    tri = np.asarray(triangles)
+    if tri.shape[1] == 3:
+        return tri
+    return np.concatenate([tri[:, [0, 3, 5]], tri[:, [3, 1, 4]], tri[:, [5, 4, 2]],
+                           tri[:, [3, 4, 5]]])
+
+
+def area_volume_gradients(P: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """∂A/∂P and ∂V/∂P (N, 3) of the flat triangulation ``flat`` (T, 3) through points P:
+    ∂a/∂p0 = ½ (p1 - p2) × n̂ and ∂V/∂p0 = (p1 × p2)/6 per triangle, cyclically."""
+    p0, p1, p2 = P[flat[:, 0]], P[flat[:, 1]], P[flat[:, 2]]
+    n = np.cross(p1 - p0, p2 - p0)
+    nh = n / np.linalg.norm(n, axis=1)[:, None]
+    gA = np.zeros_like(P)
+    gV = np.zeros_like(P)
+    for k, (a, b, c) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
+        np.add.at(gA, flat[:, k], 0.5 * np.cross(b - c, nh))
+        np.add.at(gV, flat[:, k], np.cross(b, c) / 6.0)
+    return gA, gV
+
+
+def area_volume_with_gradients(P: np.ndarray, triangles: np.ndarray):
+    """(A, V, ∂A/∂P, ∂V/∂P): area and volume of the actual (flat or 6-node) triangles and the
+    gradients of their :func:`flat_triangles` (exact for flat meshes)."""
+    A, V = area_volume(P, triangles)
+    return (A, V, *area_volume_gradients(P, flat_triangles(triangles)))
+
+
 def measures(points: np.ndarray, triangles: np.ndarray) -> ShapeMeasures:
     """All shape measures of the closed surface (points (N, 3), triangles (T, 3) or (T, 6)).
 

@@ -145,3 +145,68 @@ def subdivision_sphere(level: int, radius: float = 1.0) -> SurfaceMesh:
     m = subdivide(icosphere(0), level) if level > 0 else icosphere(0)
     p = np.asarray(m.points)
     return m.with_points(radius * p / np.linalg.norm(p, axis=1)[:, None])
+
+
+def coarse_parent(mesh: SurfaceMesh) -> tuple[np.ndarray, sp.csr_matrix] | None:
+    """The coarser control mesh whose Loop subdivision is ``mesh``, if there is one.
+
+    A closed mesh subdivided once has N = N_c + E_c nodes and T = 4 T_c triangles, so
+    N_c = N - 3T/8; :func:`subdivide` numbers the N_c old vertices first. The parent edge of a
+    new node is the pair of its neighbours with index < N_c, and every coarse triangle is read
+    off a corner child (a, m_ab, m_ca) -> (a, b, c). The candidate is accepted only if its
+    1-to-4 split reproduces the triangles of ``mesh`` exactly.
+
+    Returns:
+        (coarse triangles (T_c, 3), P) with P the (N, N_c) Loop subdivision matrix in the node
+        order of ``mesh`` (fine values of the coarse basis functions: φ^c_j = Σ_i P_ij φ_i);
+        None if ``mesh`` is not a subdivided mesh in that numbering.
+    """
+    tri = np.asarray(mesh.corners, dtype=np.int64)
+    n, t = mesh.n_points, tri.shape[0]
+    if t % 8 != 0:
+        return None
+    nc = n - 3 * t // 8
+    if nc < 4:
+        return None
+    old = tri < nc
+    corner = old.sum(axis=1) == 1
+    if corner.sum() != 3 * t // 4 or (old.sum(axis=1) > 1).any():
+        return None
+    parents: dict[int, set[int]] = {}
+    edges, _ = edge_table(tri)
+    for a, b in edges.tolist():
+        if (a < nc) != (b < nc):
+            v, e = (a, b) if a < nc else (b, a)
+            parents.setdefault(e, set()).add(v)
+    if len(parents) != n - nc or any(len(p) != 2 for p in parents.values()):
+        return None
+    coarse = []
+    for row in tri[corner]:
+        k = int(np.flatnonzero(row < nc)[0])
+        a, m1, m2 = row[k], row[(k + 1) % 3], row[(k + 2) % 3]
+        b, c = (parents[int(m1)] - {a}).pop(), (parents[int(m2)] - {a}).pop()
+        coarse.append((a, b, c))
+    coarse_tri = np.unique(_canonical(np.array(coarse, dtype=np.int64)), axis=0)
+    if coarse_tri.shape[0] != t // 4:
+        return None
+    children, cedges = split_triangles(coarse_tri, nc)
+    node_of_edge = {frozenset(p): e for e, p in parents.items()}
+    try:
+        relabel = np.concatenate([np.arange(nc), [node_of_edge[frozenset(map(int, ab))]
+                                                  for ab in cedges]])
+    except KeyError:
+        return None
+    if not np.array_equal(_canonical(relabel[children]), _canonical(tri)):
+        return None
+    S, _ = subdivision_matrix(coarse_tri, nc)
+    P = sp.csr_matrix(S)[np.argsort(relabel)]
+    return coarse_tri, P
+
+
+def _canonical(triangles: np.ndarray) -> np.ndarray:
+    """Triangles with each row rotated to start at its smallest index, rows sorted (same
+    orientation -> same rows)."""
+    t = np.asarray(triangles, dtype=np.int64)
+    k = t.argmin(axis=1)
+    rows = np.stack([t[np.arange(t.shape[0]), (k + j) % 3] for j in range(3)], axis=1)
+    return rows[np.lexsort(rows.T[::-1])]
