@@ -194,12 +194,15 @@ class SurfaceOperator(abc.ABC):
         """(A, V, ∂A/∂points, ∂V/∂points (N, 3)): the total area and the enclosed volume that
         the dynamics conserves, and their gradients with respect to the operator's points.
 
-        The area must be the one that the tension constrains (the sum of the tension mass
-        matrix): the area relaxation of the solve and the post-step restoration then drive
-        the same quantity. For the finite-element operators that is the area of the (flat or
-        curved) triangles through the nodes; Loop overrides it with its limit surface's. The
-        volume is that of the triangles through :meth:`surface_points`, the one the solve's
-        volume constraint uses.
+        Both are those of the (flat or curved) triangles through :meth:`surface_points`, for
+        every operator: for the finite-element operators the area is also the one their
+        tension constrains (the sum of the tension mass matrix). For Loop it is not (the
+        tension holds the limit surface's area, 0.5 % larger at 642 nodes), but restoring
+        the limit surface's area and volume instead was measured not to help its long runs
+        (642 control points, wall shear at Ca = 2: still no transition by γ̇t = 5.25, where
+        the P1 operator's t_tr is 4.71) and drifts the flat reduced volume that the
+        diagnostics report (+2.4e-3 over a t = 2 relaxation at 162 nodes), so Loop keeps the
+        flat measures.
         """
         A, V, gA, gV = area_volume_with_gradients(self.surface_points(points),
                                                   self.mesh.triangles)

@@ -11,11 +11,12 @@
 * :func:`restore_area_volume` restores the total area and/or the enclosed volume exactly (to
   1e-12): the smallest displacement of the points onto {A = A0, V = V0}, by Newton steps
   along the area and volume gradients, for the area and volume that the operator conserves
-  (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`: for Loop the limit
-  surface's area, which its tension constrains; :func:`project_area_volume` is the geometric
-  case of surface points). The drift it removes is the discretisation error
-  of the inextensibility and incompressibility constraints (first order in dt for the area,
-  the collocated single layer's spatial error for the volume); left alone, the total area
+  (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`, the one definition that
+  the solve's volume constraint, this restoration and the drift monitor share;
+  :func:`project_area_volume` is the geometric case of surface points). The drift it
+  removes is the discretisation error of the inextensibility and incompressibility
+  constraints (first order in dt for the area, the collocated single layer's spatial error
+  for the volume); left alone, the total area
   settles at an offset of (drift rate)/α under the area relaxation of the tension solve
   (measured: -1.9e-3 in the relaxation of a 162-node oblate vesicle with α = 10).
 """
@@ -99,8 +100,7 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
 
 
 def restore_area_volume(X: np.ndarray, measure, area0: float | None, volume0: float | None,
-                        rtol: float = 1e-12, max_iterations: int = 15,
-                        metric=None) -> np.ndarray:
+                        rtol: float = 1e-12, max_iterations: int = 15) -> np.ndarray:
     """The points moved by the smallest displacement that restores the total area (if
     ``area0`` is given) and the enclosed volume (if ``volume0`` is given).
 
@@ -131,10 +131,9 @@ def restore_area_volume(X: np.ndarray, measure, area0: float | None, volume0: fl
             scale.append(volume0)
         if not res or max(abs(r) / s for r, s in zip(res, scale)) < rtol:
             break
-        dirs = [metric(g) for g in grads] if metric is not None else grads
-        Gm = np.array([[np.vdot(a, b) for b in dirs] for a in grads])
+        Gm = np.array([[np.vdot(a, b) for b in grads] for a in grads])
         lam = np.linalg.solve(Gm, np.array(res))
-        X = X + sum(lc * d for lc, d in zip(lam, dirs))
+        X = X + sum(lc * g for lc, g in zip(lam, grads))
     return X
 
 

@@ -156,34 +156,6 @@ class LoopOperator(SurfaceOperator):
         quadrature points of the limit surface."""
         return kernels.surface_quadrature(self._check(points), *self._args)
 
-    def conserved_measures(self, points) -> tuple[float, float, np.ndarray, np.ndarray]:
-        """Area and volume of the limit surface (by the quadrature), with their gradients: Dᵀ1
-        (the shape derivative ∫∇s·N_b dS, exact: the Loop basis is a partition of unity) and
-        ∫ N_b n dS (the volume's, to the quadrature error: 1e-6 relative at 162 nodes).
-
-        Both must be the limit surface's: the tension constrains its area, and restoring a
-        measure of the flat triangles through the limit vertices instead (area, or volume
-        together with the limit area) moves the control points along a direction that is
-        rough at the mesh scale in the Loop basis; under the combined area-volume Newton step
-        (nearly parallel gradients) that roughness is amplified into bending-force spikes at
-        the valence-5 vertices (measured after the 0.5 relaxation of the 642-node oblate:
-        largest nodal force 1478 with the flat volume, 35 with the limit one)."""
-        X = self._check(points)
-        De = kernels.element_arrays(X, *self._args, self.kappa, False, False, True)[3]
-        gA = np.asarray(self._div_scatter()(De).sum(axis=0)).reshape(-1, 3)
-        pos, wj, nrm, _, _ = self.quadrature_points(X)
-        q = self.quadrature
-        E, nmax = self.elements.patch.shape
-        element = np.repeat(np.arange(E), np.diff(q.offsets))
-        values = q.basis[q.basis_row, 0, :]  # (Q, nmax) N_a at each quadrature point
-        valid = np.arange(nmax)[None, :] < self.elements.patch_size[element][:, None]
-        contrib = (wj[:, None, None] * values[:, :, None] * nrm[:, None, :])[valid]
-        gV = np.zeros((self.n_nodes, 3))
-        np.add.at(gV, self.elements.patch[element][valid], contrib)
-        area = float(wj.sum())
-        volume = float(np.einsum("qk,qk,q->", pos, nrm, wj) / 3.0)
-        return area, volume, gA, gV
-
     def area_volume(self, points) -> tuple[float, float]:
         """Area and enclosed volume of the limit surface (by the quadrature)."""
         pos, wj, nrm, _, _ = self.quadrature_points(points)
