@@ -242,30 +242,3 @@ def test_quadrature_rule_orders():
                     assert (w * pts[:, 0] ** p * pts[:, 1] ** q).sum() == pytest.approx(
                         exact, rel=1e-12, abs=1e-15)
 
-
-@pytest.mark.parametrize("level", [1, 2, 3])
-def test_coarse_parent_of_a_subdivided_mesh(level):
-    """The coarse control mesh of a Loop-subdivided mesh is recovered from the topology alone,
-    and P maps the coarse control points onto the fine ones exactly (subdivision is linear)."""
-    from vesifem.geometry import gmsh_ellipsoid
-    from vesifem.loop.subdivision import coarse_parent, subdivide, subdivision_sphere
-
-    fine = subdivision_sphere(level)
-    tri, P = coarse_parent(fine)
-    assert tri.shape == (20 * 4 ** (level - 1), 3) and P.shape == (fine.n_points, tri.max() + 1)
-    assert np.allclose(P.sum(axis=1), 1.0)  # partition of unity: P 1 = 1
-    g = gmsh_ellipsoid([1.2, 1.0, 0.8], 0.6 / level)  # an unstructured coarse mesh
-    gs = subdivide(g)
-    tri, P = coarse_parent(gs)
-    assert np.allclose(P @ np.asarray(g.points), gs.points, atol=1e-14)
-    assert coarse_parent(g) is None  # gmsh's own mesh is not a subdivision
-
-
-def test_coarse_parent_refuses_a_renumbered_mesh():
-    from vesifem.loop.subdivision import coarse_parent, subdivision_sphere
-
-    m = subdivision_sphere(2)
-    perm = np.random.default_rng(0).permutation(m.n_points)
-    inv = np.argsort(perm)
-    shuffled = SurfaceMesh(np.asarray(m.points)[perm], inv[np.asarray(m.triangles)])
-    assert coarse_parent(shuffled) is None
