@@ -166,6 +166,27 @@ def test_convergence_against_analytic_spheroid_force(kind, name):
     assert rows[-1].velocity_l2 < v_bound
 
 
+# Velocity errors on the gmsh (unstructured) family at about 2560 nodes, measured
+# 2026-12-15 (benchmarks/output/force_candidates.csv), oblate / prolate: fem-p1-lumped
+# 0.41 / 0.65, fem-p2 1.17 / 3.06, against 0.135 / 0.163 and 0.15 / 0.26 on the structured
+# family of the same size: the mixed curvature loses its accuracy on irregular meshes (nodal
+# H error 15x larger for P2). Known defects, asserted as bounds to be improved.
+GMSH_VELOCITY_BOUND = {("fem-p1-lumped", "oblate"): 0.5, ("fem-p1-lumped", "prolate"): 0.8,
+                       ("fem-p2", "oblate"): 1.5, ("fem-p2", "prolate"): 3.8}
+
+
+@pytest.mark.parametrize("kind", ["oblate", "prolate"])
+@pytest.mark.parametrize("name", ["fem-p1-lumped", "fem-p2"])
+def test_velocity_error_on_gmsh_meshes(kind, name):
+    from vesifem.analysis.bending import gmsh_meshes
+
+    a, _, c = spheroid_for_reduced_volume(0.635, kind)
+    r = operator_errors(name, [a, a, c], (4,), lambda P: spheroid_bending_force(P, a, c),
+                        spheroid_energy(a, c), repeat=1, family=gmsh_meshes)[0]
+    assert abs(r.n_nodes / 2562 - 1) < 0.05
+    assert r.velocity_l2 < GMSH_VELOCITY_BOUND[(name, kind)]
+
+
 def test_fem_against_loop_on_the_same_meshes():
     """Cross-validation without an analytic force (triaxial ellipsoid 1.3 x 1.0 x 0.7, Loop on
     the same control meshes as reference). Measured relative L2 velocity differences
