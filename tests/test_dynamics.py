@@ -412,3 +412,43 @@ def test_a_failed_adaptive_step_is_retried_smaller(tmp_path, monkeypatch):
         run(relaxation(0.02, adaptive=True, tol=1e-14, dt_min=1e-3), out=tmp_path / "b",
             progress=False)
     assert exc.value.reason == "dt-min"
+
+
+def test_adaptive_step_rejects_on_its_error_before_checking_the_trial_state(monkeypatch):
+    """A trial step too large for the tolerance may end anywhere, e.g. through the wall: it is
+    rejected for its error estimate and retried smaller, not taken as a fault of the vesicle
+    (a stub integrator whose error estimate is dt and whose nodes fall at speed 10)."""
+    from types import SimpleNamespace
+
+    import vesifem.dynamics.stepper as stepper_module
+    from vesifem.dynamics.monitor import Monitor, face_normals
+    from vesifem.geometry import icosphere
+
+    m = icosphere(1)
+    P0 = np.asarray(m.points) + [0.0, 1.5, 0.0]  # lowest node at y = 0.5
+
+    class Falling:
+        error_order = 1
+
+        def step_with_error(self, model, state, dt, options):
+            new = VesicleState(np.asarray(state.points) - [0.0, 10.0 * dt, 0.0], state.tension,
+                               state.t + dt, state.step + 1)
+            v = np.tile([0.0, -10.0, 0.0], (m.n_points, 1))
+            return new, SimpleNamespace(error_estimate=dt, field=SimpleNamespace(velocity=v))
+
+    monkeypatch.setattr(stepper_module, "integrator", lambda name: Falling())
+    from vesifem.dynamics.scene import StopSpec
+
+    monitor = Monitor(StopSpec(min_gap=0.01), True, m.triangles, 1.0, 1.0,
+                      face_normals(P0, np.asarray(m.corners)), lambda P: (1.0, 1.0))
+    st = SimpleNamespace(model=None, op=SimpleNamespace(surface_points=lambda X: X),
+                         method="stub", trap_tol=1e-6, trap_maxiter=30, monitor=monitor,
+                         corrections=stepper_module.Corrections(), time_scale=1.0,
+                         last_drifts=(0.0, 0.0))
+    control = stepper_module.StepControl(tol=1e-2, dt_min=1e-8, dt_max=1.0)
+    state = VesicleState(P0, np.zeros(m.n_points))
+    new, _, _, attempts = stepper_module.advance_adaptive(st, state, 0.1, 1.0, control)
+    # the first trial (dt 0.1) would have ended 0.5 below the wall
+    assert attempts[0].outcome == "error" and attempts[0].dt == pytest.approx(0.1)
+    assert attempts[-1].outcome == "accepted" and attempts[-1].dt <= 1e-2
+    assert np.asarray(new.points)[:, 1].min() > 0.4

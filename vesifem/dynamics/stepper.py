@@ -6,8 +6,9 @@ scene, the post-step corrections (tangential regularisation, area/volume project
 
 :meth:`Stepper.advance_adaptive` chooses the step from the integrator's local error estimate
 (:meth:`~vesifem.dynamics.integrators.Integrator.step_with_error`): a step whose estimate
-exceeds ``tol``, or that fails with a fault a smaller step can cure (a solver that does not
-converge, NaN, blow-up, an inverted triangle, drift), is rejected and retried smaller; the next
+exceeds ``tol`` (judged before any check of the trial state), or that fails with a fault a
+smaller step can cure (a solver that does not converge, NaN, blow-up, an inverted triangle,
+drift), is rejected and retried smaller; the next
 step is dt · min(grow, max(shrink, safety (tol/err)^(1/(p+1)))), p the order of the estimated
 solution. A step that would end past ``t_stop`` (the next output, checkpoint or the end) is
 clipped to end exactly there. A step below ``dt_min`` is the fault "dt-min".
@@ -166,6 +167,14 @@ def advance_adaptive(stepper: Stepper, state: VesicleState, dt_try: float, t_sto
         t_new = t_stop if clipped else state.t + dt
         try:
             new, info = integ.step_with_error(stepper.model, state, dt, options)
+            err = info.error_estimate
+            if np.isfinite(err) and err > control.tol:
+                # rejected on its error estimate before any check of the trial state: a
+                # step too large may end anywhere (through the wall, below min_gap),
+                # which is no fault of the vesicle
+                attempts.append(Attempt(state.t, dt, err, "error"))
+                dt_try = dt * control.factor(err, integ.error_order)
+                continue
             vmax = float(np.abs(info.field.velocity).max())
             stepper.monitor.check_points(stepper.op.surface_points(new.points), t_new * ts, vmax)
         except BaseException as exc:
@@ -177,8 +186,7 @@ def advance_adaptive(stepper: Stepper, state: VesicleState, dt_try: float, t_sto
             attempts.append(Attempt(state.t, dt, float("nan"), fault.reason))
             dt_try = dt * control.retry_shrink
             continue
-        err = info.error_estimate
-        if not err <= control.tol:
+        if not err <= control.tol:  # NaN estimate of a finite state
             attempts.append(Attempt(state.t, dt, err, "error"))
             dt_try = dt * control.factor(err, integ.error_order)
             continue
