@@ -74,3 +74,27 @@ def test_p2_regularisation_is_refused():
 
     with pytest.raises(SceneError, match="regularize"):
         Scene.from_dict({"model": {"operator": "fem-p2", "regularize": 1.0}})
+
+
+@pytest.mark.parametrize("name", ["fem-p1-lumped", "loop"])
+def test_conserved_measures_are_the_triangles_and_their_exact_gradients(name):
+    """The area and volume that a run conserves (one definition for the solve, the
+    restoration and the monitor): those of the flat triangles through the surface points, with
+    gradients with respect to the operator's points (Loop: control points, through the limit
+    matrix) that match central differences to O(ε²)."""
+    from vesifem.geometry import area_volume
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    m = subdivision_sphere(2)
+    m = m.with_points(np.asarray(m.points) * [1.3, 1.0, 0.7])
+    op = make_operator(name, m)
+    X = op.fit_control_points(np.asarray(m.points))
+    A, V, gA, gV = op.conserved_measures(X)
+    assert (A, V) == pytest.approx(area_volume(op.surface_points(X), m.triangles), rel=1e-14)
+    d = np.random.default_rng(3).normal(size=X.shape)
+    eps = 1e-5
+    Ap, Vp = op.conserved_measures(X + eps * d)[:2]
+    Am, Vm = op.conserved_measures(X - eps * d)[:2]
+    assert (Ap - Am) / (2 * eps) == pytest.approx(np.vdot(gA, d), rel=1e-8)
+    assert (Vp - Vm) / (2 * eps) == pytest.approx(np.vdot(gV, d), rel=1e-8)
