@@ -93,6 +93,7 @@ def test_conserved_measures_are_the_triangles_and_their_exact_gradients(name):
     A, V, gA, gV = op.conserved_measures(X)
     assert (A, V) == pytest.approx(area_volume(op.surface_points(X), m.triangles), rel=1e-14)
     d = np.random.default_rng(3).normal(size=X.shape)
+    d /= np.linalg.norm(d)  # a unit direction: the O(ε²) term of the cubic volume stays small
     eps = 1e-5
     Ap, Vp = op.conserved_measures(X + eps * d)[:2]
     Am, Vm = op.conserved_measures(X - eps * d)[:2]
