@@ -25,3 +25,18 @@ def test_point_data_shape_checked(tmp_path):
     m = ellipsoid_mesh(1, [1, 1, 1])
     with pytest.raises(ValueError, match="rows"):
         write_mesh(tmp_path / "x.vtu", m, {"bad": np.zeros(3)})
+
+
+def test_provenance_records_the_commit_of_the_imported_code(monkeypatch):
+    """A long-lived process (a sweep's Dask worker) runs the code it imported: the recorded
+    commit is the one at import, and a checkout that moved on since is flagged."""
+    from vesifem.bem import BemOptions
+    from vesifem.dynamics import outputs
+
+    prov = outputs.provenance(BemOptions())
+    assert prov["git_commit"] == outputs.IMPORTED_COMMIT
+    assert "source_changed_since_import" not in prov or outputs.git_commit() != prov["git_commit"]
+    monkeypatch.setattr(outputs, "git_commit", lambda: "0" * 40)
+    prov = outputs.provenance(BemOptions())
+    assert prov["git_commit"] == outputs.IMPORTED_COMMIT != "0" * 40
+    assert prov["source_changed_since_import"] is True

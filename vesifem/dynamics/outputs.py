@@ -20,6 +20,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -249,9 +250,22 @@ def thread_counts() -> dict:
     return out
 
 
+#: the commit of the source tree when this module was imported: the code a long-lived process
+#: (a Dask worker of a sweep) actually runs, even after later commits to the checkout
+IMPORTED_COMMIT = git_commit()
+
+
 def provenance(bem_options) -> dict:
-    return {"git_commit": git_commit(), "command": [sys.executable, *sys.argv],
-            "threads": thread_counts(), "bem_options": asdict(bem_options)}
+    """What made a run: the commit of the code that ran (``git_commit``, taken at import;
+    ``source_changed_since_import`` when the checkout has moved on since), the command, thread
+    counts and the single-layer options."""
+    out: dict[str, Any] = {"git_commit": IMPORTED_COMMIT,
+                           "command": [sys.executable, *sys.argv],
+                           "threads": thread_counts(), "bem_options": asdict(bem_options)}
+    now = git_commit()
+    if now != IMPORTED_COMMIT:
+        out["source_changed_since_import"] = True
+    return out
 
 
 # -- progress ----------------------------------------------------------------------------------
