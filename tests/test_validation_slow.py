@@ -143,7 +143,8 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
 
     Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5; flips
     fix angles, not edge lengths: the ratio was 3.6-5.8 at the rows printed every 3 γ̇t and
-    8.04 at its maximum (Ca = 2, free space; the other five cases not run yet). Bound: 10."""
+    8.04 at its maximum (Ca = 2, free space). Ca = 0.7 near the wall passed the same bounds
+    (2026-12-15, 28 min beside a sweep); the other four cases not run yet. Bound: 10."""
     res = run(_tank_treading(3, ca, wall, 20.0, 40.0), out=tmp_path, progress=False)
     d = res.diagnostics
     assert res.summary["status"] == "completed"
