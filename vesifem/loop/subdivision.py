@@ -145,4 +145,3 @@ def subdivision_sphere(level: int, radius: float = 1.0) -> SurfaceMesh:
     m = subdivide(icosphere(0), level) if level > 0 else icosphere(0)
     p = np.asarray(m.points)
     return m.with_points(radius * p / np.linalg.norm(p, axis=1)[:, None])
-
