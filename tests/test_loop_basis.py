@@ -241,4 +241,3 @@ def test_quadrature_rule_orders():
                     exact = factorial(p) * factorial(q) / factorial(p + q + 2)
                     assert (w * pts[:, 0] ** p * pts[:, 1] ** q).sum() == pytest.approx(
                         exact, rel=1e-12, abs=1e-15)
-
