@@ -358,6 +358,28 @@ def test_analyze_writes_the_threshold_table_and_figures(quick_sweep, tmp_path):
     assert math.isfinite(float(fit["ca_c_low"]))
 
 
+def test_analyze_pools_several_sweeps_group_by_group(quick_sweep, tmp_path):
+    """Several directories: each sweep's grid point is fitted on its own (the same v on two
+    meshes must not be mixed), so a copy of a sweep gives the same fit twice."""
+    from vesifem.cli.main import main
+    from vesifem.io.tables import read_csv
+
+    _, out = quick_sweep
+    other = tmp_path / "again"
+    shutil.copytree(out, other)
+    analyze(out, tmp_path / "one")
+    analyze([out, other], tmp_path / "both")
+    one = read_csv(tmp_path / "one" / "ca_c.csv")
+    both = read_csv(tmp_path / "both" / "ca_c.csv")
+    assert len(both) == 2 * len(one)
+    assert {t["group"].split(":")[0] for t in both} == {out.name, "again"}
+    for t in one:
+        twins = [b for b in both if b["group"].split(":", 1)[1] == t["group"]
+                 and b["method"] == t["method"]]
+        assert len(twins) == 2 and all(b["ca_c"] == t["ca_c"] for b in twins)
+    assert main(["analyze", str(out), str(other)]) == 2  # several need --out
+
+
 def test_bisection_rounds_do_not_depend_on_the_order_results_arrive(tmp_path):
     """A restarted sweep gets its finished cases back in any order: the rounds of a parallel
     bisection must be the same whatever the order (a round starts when the last one ends)."""

@@ -159,9 +159,9 @@ def _analyze(args) -> int:
     from vesifem.sweep.analysis import AnalysisError, analyze
 
     try:
-        written = analyze(Path(args.dir), Path(args.out) if args.out else None)
+        written = analyze([Path(d) for d in args.dir], Path(args.out) if args.out else None)
     except AnalysisError as exc:
-        print(f"vesifem: cannot analyze {args.dir}: {exc}", file=sys.stderr)
+        print(f"vesifem: cannot analyze {' '.join(args.dir)}: {exc}", file=sys.stderr)
         return 2
     for p in written:
         print(p)
@@ -199,9 +199,11 @@ def main(argv=None) -> int:
                     "[cluster] key (repeatable), e.g. shape.level=2, "
                     "shape.reduced_volume=[0.63,0.648]")
     sw.add_argument("--quiet", action="store_true")
-    an = sub.add_parser("analyze", help="fits, tables and figures of a sweep directory")
-    an.add_argument("dir")
-    an.add_argument("--out", help="where to write (default DIR/analysis)")
+    an = sub.add_parser("analyze", help="fits, tables and figures of sweep directories")
+    an.add_argument("dir", nargs="+", help="sweep directory; several are pooled, each "
+                    "grid point fitted on its own")
+    an.add_argument("--out", help="where to write (default DIR/analysis; required for "
+                    "several)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -161,6 +161,34 @@ def load_results(sweep_dir: Path) -> tuple[list[dict], list[dict], dict]:
     return rows, brackets, spec
 
 
+def load_sweeps(sweep_dirs) -> tuple[list[dict], list[dict]]:
+    """(results rows, bracket rows) of one or several sweep directories, pooled.
+
+    Every results row gains ``sweep_dir`` (its directory, for the case files). With several
+    directories each ``group`` is prefixed by its directory's name (``paper-m5:v=0.635``), so
+    that the same grid point of two sweeps (another mesh, tolerance or horizon) is fitted on
+    its own.
+
+    Args:
+        sweep_dirs: a directory, or a sequence of them.
+
+    Raises:
+        AnalysisError: a directory is not a sweep directory, or two have the same name.
+    """
+    dirs = [Path(sweep_dirs)] if isinstance(sweep_dirs, (str, Path)) else \
+        [Path(d) for d in sweep_dirs]
+    names = [d.resolve().name for d in dirs]
+    if len(set(names)) != len(names):
+        raise AnalysisError(f"two sweep directories have the same name: {names}")
+    rows, brackets = [], []
+    for d, name in zip(dirs, names, strict=True):
+        rs, bs, _ = load_results(d)
+        prefix = f"{name}:" if len(dirs) > 1 else ""
+        rows += [dict(r, sweep_dir=str(d), group=prefix + r.get("group", "")) for r in rs]
+        brackets += [dict(b, group=prefix + b.get("group", "")) for b in bs]
+    return rows, brackets
+
+
 def _key(row: dict) -> tuple[float, bool, str]:
     """(v, wall, the sweep's group: its grid point) of a results row."""
     return (round(_num(row.get("reduced_volume")), 6), row.get("wall", "true") == "true",
@@ -352,7 +380,7 @@ def _lift_plots(rows, sweep_dir: Path, out: Path, plt) -> list[Path]:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     any_ = False
     for r in sorted(rows, key=lambda r: (_key(r), float(r["ca"]))):
-        d = sweep_dir / "cases" / r["case"] / "diagnostics.csv"
+        d = Path(r.get("sweep_dir", sweep_dir)) / "cases" / r["case"] / "diagnostics.csv"
         if r.get("wall") != "true" or not d.is_file():
             continue
         diag = read_diagnostics(d)
@@ -409,9 +437,24 @@ def comparison_markdown(table: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def analyze(sweep_dir: Path, out: Path | None = None) -> list[Path]:
-    """Write ca_c.csv, fits.csv, comparison.md and the figures of a sweep directory."""
-    rows, brackets, _ = load_results(sweep_dir)
+def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
+    """Write ca_c.csv, fits.csv, comparison.md and the figures of one sweep directory or of
+    several pooled (:func:`load_sweeps`).
+
+    Args:
+        sweep_dirs: a sweep directory, or a sequence of them.
+        out: where to write; default ``DIR/analysis`` for one directory (required for
+            several).
+
+    Raises:
+        AnalysisError: nothing to analyze, or several directories and no ``out``.
+    """
+    many = not isinstance(sweep_dirs, (str, Path)) and len(sweep_dirs) > 1
+    if many and out is None:
+        raise AnalysisError("several sweep directories need --out")
+    first = Path(sweep_dirs) if isinstance(sweep_dirs, (str, Path)) else Path(sweep_dirs[0])
+    rows, brackets = load_sweeps(sweep_dirs)
+    sweep_dir = first
     if "ca" not in (rows[0] if rows else {}):
         raise AnalysisError("the sweep varies no Ca (model.ca): nothing to fit")
     out = out or sweep_dir / "analysis"
