@@ -359,6 +359,34 @@ def test_semi_implicit_2_is_second_order_on_a_relaxation():
             assert lo <= order <= hi, (method, col, q, order)
 
 
+def test_loop_sbdf2_relaxation_lowers_the_energy_at_every_step():
+    """Ca = 0 is a gradient flow of the bending energy: a stable scheme lowers it at every
+    step. Loop, 642 control points fitted to the v = 0.635 oblate spheroid, free space, ten
+    SBDF2 steps of dt = 0.05 (the demo's first step). Linearised with the mixed K M⁻¹K
+    instead of Loop's own Hessian K₂, the same steps raised E/8π from 1.888 to 1.893 at the
+    fifth step and blew up by the tenth (4.8e3; measured): the mixed form is the Hessian of
+    the L² projection of Δs x and underestimates Loop's mesh-scale stiffness (generalized
+    eigenvalues of K₂ against K M⁻¹K up to 2.7 at 642 control points), beyond the 4/3 that
+    SBDF2's extrapolated explicit part tolerates at large steps (semi-implicit Euler: 2)."""
+    from vesifem.dynamics.integrators import step
+    from vesifem.dynamics.state import VesicleState
+    from vesifem.geometry import scale_to_ellipsoid, spheroid_for_reduced_volume
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    m = scale_to_ellipsoid(subdivision_sphere(3), spheroid_for_reduced_volume(0.635, "oblate"))
+    op = make_operator("loop", m)
+    X = op.fit_control_points(np.asarray(m.points))
+    model = VesicleModel(op, wall=False, shear_rate=0.0, area_relaxation=10.0,
+                         volume_constraint=True)
+    st = VesicleState(X, np.zeros(op.n_nodes))
+    energies = [op.energy(X)]
+    for _ in range(10):
+        st, _ = step(model, st, 0.05, "semi-implicit-2")
+        energies.append(op.energy(st.points))
+    assert np.all(np.diff(energies) < 0), np.array(energies) / (8 * np.pi)
+
+
 def test_adaptive_outputs_at_exact_times_and_resume_bitwise(tmp_path):
     """Adaptive semi-implicit-2: rows at the exact output times (steps clipped to them), the
     dt history in steps.csv and summary.json, and a run cut after 12 accepted steps resumes

@@ -56,6 +56,19 @@ def test_invariances_and_zero_total_force_and_torque(ellipsoid_op, rng):
     assert np.abs(np.cross(X, st.gradient).sum(axis=0)).max() < 1e-12 * scale * np.abs(X).max()
 
 
+def test_bending_hessian_is_the_energy_of_the_surface_laplacian(ellipsoid_op):
+    """K₂ = ∫ΔsN_aΔsN_b dS. Δs x = -2H n on any surface, so ½ Σ_k X_kᵀK₂X_k = ∫2H² dS = E/κ
+    at the discrete level too (the same quadrature: equal to round-off); K₂ is symmetric
+    and positive semi-definite, with the constants in its null space (Δs 1 = 0)."""
+    op, X = ellipsoid_op
+    K2 = op.bending_hessian(X)
+    E = op.energy(X) / op.kappa
+    assert 0.5 * float(np.einsum("ik,ik->", X, K2 @ X)) == pytest.approx(E, rel=1e-10)
+    assert abs(K2 - K2.T).max() < 1e-12 * abs(K2).max()
+    assert np.abs(K2 @ np.ones(op.n_nodes)).max() < 1e-10 * abs(K2).max()
+    assert np.linalg.eigvalsh(K2.toarray()).min() > -1e-10 * abs(K2).max()
+
+
 def test_divergence_operator(ellipsoid_op, rng):
     op, X = ellipsoid_op
     st = op.evaluate(X)

@@ -181,6 +181,12 @@ class SurfaceOperator(abc.ABC):
         """(N, N) Laplace-Beltrami stiffness matrix K (∫∇sφ_a·∇sφ_b dS) of the velocity space;
         -M⁻¹K X is the curvature vector, M⁻¹KM⁻¹K the discrete bi-Laplacian."""
 
+    def bending_hessian(self, points) -> sp.csr_matrix | None:
+        """(N, N) the principal part K₂ of the bending energy's Hessian (κ K₂ ⊗ I3) where
+        the operator's basis has one (``∫Δsφ_aΔsφ_b dS`` needs a C1 basis: Loop), or None:
+        the semi-implicit schemes then use the mixed form K M⁻¹K (finite elements)."""
+        return None
+
     def tension_mass(self, points) -> sp.csr_matrix:
         """(n_t, n_t) mass matrix of the tension space (the velocity mass matrix when the
         tension uses the same space)."""

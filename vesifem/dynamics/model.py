@@ -269,7 +269,8 @@ class VesicleModel:
 
         Everything is evaluated at the geometry X; the bending force at the end of the step is
         linearised about X, f^κ(X + d + w dt v) ≈ f^κ(X) - κ B (d + w dt v), with
-        B = M⁻¹K M⁻¹K, M the operator's own mass matrix (``SurfaceState.mass``: consistent for
+        B = M⁻¹H, H the operator's bending Hessian (``bending_hessian``: Loop) or K M⁻¹K
+        (finite elements), M the operator's own mass matrix (``SurfaceState.mass``: consistent for
         loop, fem-p1 and fem-p2, lumped for fem-p1-lumped; for Loop it must be the consistent
         one: a lumped M misses the high-frequency stiffness of the smooth basis on mesh-scale
         modes, which then blow up). The semi-implicit Euler step is w = 1, d = 0; the SBDF2
@@ -301,7 +302,8 @@ class VesicleModel:
         t2 = time.perf_counter()
         kappa = self.op.kappa
         C, target = self.constraints(X, state)
-        system = SaddleSystem(G, K, mass, C, self.values3, weight * dt * kappa)
+        system = SaddleSystem(G, K, mass, C, self.values3, weight * dt * kappa,
+                              self.op.bending_hessian(X))
         f_lin = state.force if displacement is None else \
             state.force - kappa * system.bilaplacian(np.asarray(displacement))
         xc = self.collocation_points(X)

@@ -1,8 +1,11 @@
 """The saddle system of the semi-implicit step and its lagged dense-LU preconditioner.
 
 With the bending force linearised at X_n, f^κ(X_n + dt v) ≈ f^κ(X_n) - dt κ B v with
-B = M⁻¹K M⁻¹K per component (K the Laplace-Beltrami stiffness, M the operator's own mass
-matrix of the current surface), the velocity v (N, 3) and the tension γ (n_t,) solve
+B = M⁻¹H per component, M the operator's own mass matrix of the current surface and H the
+principal part of the bending energy's Hessian: the operator's own
+(:meth:`~vesifem.operators.SurfaceOperator.bending_hessian`, Loop: ∫ΔsN_aΔsN_b dS) or the
+mixed form K M⁻¹K (K the Laplace-Beltrami stiffness; finite elements), the velocity v (N, 3)
+and the tension γ (n_t,) solve
 
     (L + dt κ G B) v + G M⁻¹Dᵀ γ = v∞ + G f^κ,    D v = r,
 
@@ -17,7 +20,9 @@ system at an earlier step, made by one of two factorisers:
   part G_n (``SingleLayerOperator.near_matrix``), written with auxiliary unknowns so that it
   stays sparse, s = dt κ B v + M⁻¹Dᵀγ and w = M⁻¹K v:
 
-      L v + G_n s = r_1,   M s - dt κ K w - Dᵀγ = 0,   M w - K v = 0,   D v = r_2.
+      L v + G_n s = r_1,   M s - dt κ K w - Dᵀγ = 0,   M w - K v = 0,   D v = r_2
+
+  (with the operator's own H: M s - dt κ H v - Dᵀγ = 0, and no w).
 
   The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
   absorbs the smooth remainder in a number of iterations that grows slowly with N
@@ -51,6 +56,7 @@ class SaddleSystem:
             where the volume is constrained.
         L3: (3N, 3N) values matrix ⊗ I3.
         dt_kappa: dt κ (simulation time × bending modulus).
+        H: (N, N) the operator's bending Hessian, or None for the mixed form K M⁻¹K.
     """
 
     G: SingleLayerOperator
@@ -59,6 +65,7 @@ class SaddleSystem:
     D: sp.csr_matrix
     L3: sp.csr_matrix
     dt_kappa: float
+    H: sp.csr_matrix | None = None
 
     @property
     def n(self) -> int:
@@ -69,7 +76,9 @@ class SaddleSystem:
         return 3 * self.n + self.D.shape[0]
 
     def bilaplacian(self, v: np.ndarray) -> np.ndarray:
-        """B v = M⁻¹K M⁻¹K v for v (N, 3)."""
+        """B v = M⁻¹H v (or M⁻¹K M⁻¹K v) for v (N, 3)."""
+        if self.H is not None:
+            return self.mass.solve(self.H @ v)
         return self.mass.solve(self.K @ self.mass.solve(self.K @ v))
 
     def tension_force(self, gamma: np.ndarray) -> np.ndarray:
@@ -96,8 +105,11 @@ class SaddleSystem:
         if G is None:
             raise ValueError("the dense saddle matrix needs a stored single-layer matrix")
         n, nt = self.n, self.D.shape[0]
-        Y = self.mass.solve(self.K.toarray())  # M⁻¹K, dense (N, N)
-        Bs = Y @ Y
+        if self.H is not None:
+            Bs = self.mass.solve(self.H.toarray())  # M⁻¹H, dense (N, N)
+        else:
+            Y = self.mass.solve(self.K.toarray())  # M⁻¹K, dense (N, N)
+            Bs = Y @ Y
         A = np.empty((3 * n, 3 * n))
         for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
             # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
@@ -110,8 +122,8 @@ class SaddleSystem:
         return np.block([[A, G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
 
     def near_field(self) -> sp.csc_matrix:
-        """The sparse extended system of :func:`near_field_lu` (9N + n_c)², unknowns
-        (v, s, w, γ)."""
+        """The sparse extended system of :func:`near_field_lu`: (9N + n_c)², unknowns
+        (v, s, w, γ), or (6N + n_c)², unknowns (v, s, γ), with the operator's own H."""
         n3 = 3 * self.n
         I3 = sp.eye(3, format="csr")
         M3 = sp.kron(self.mass.M, I3, format="csr")
@@ -120,6 +132,12 @@ class SaddleSystem:
         DT = self.D.T.tocsr()
         nc = self.D.shape[0]
         Z = None
+        if self.H is not None:  # no auxiliary w: M s - dt κ H v - Dᵀγ = 0
+            H3 = sp.kron(self.H, I3, format="csr")
+            A = sp.bmat([[self.L3, Gn, sp.csr_matrix((n3, nc))],
+                         [-self.dt_kappa * H3, M3, -DT],
+                         [self.D, Z, sp.csr_matrix((nc, nc))]], format="csc")
+            return A
         A = sp.bmat([[self.L3, Gn, Z, sp.csr_matrix((n3, nc))],
                      [Z, M3, -self.dt_kappa * K3, -DT],
                      [-K3, Z, M3, Z],
@@ -141,14 +159,16 @@ def near_field_lu(system: SaddleSystem):
     returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side
     (r_1, 0, 0, r_2)."""
     n3, nc = 3 * system.n, system.D.shape[0]
-    lu = sla.splu(system.near_field(), permc_spec="COLAMD")
+    A = system.near_field()
+    m = A.shape[0] - nc  # the (v, s[, w]) unknowns
+    lu = sla.splu(A, permc_spec="COLAMD")
 
     def solve(r: np.ndarray) -> np.ndarray:
-        rhs = np.zeros(3 * n3 + nc)
+        rhs = np.zeros(m + nc)
         rhs[:n3] = r[:n3]
-        rhs[3 * n3:] = r[n3:]
+        rhs[m:] = r[n3:]
         z = lu.solve(rhs)
-        return np.concatenate([z[:n3], z[3 * n3:]])
+        return np.concatenate([z[:n3], z[m:]])
 
     return solve
 

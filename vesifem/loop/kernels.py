@@ -191,3 +191,46 @@ def surface_quadrature(X, patch, psize, qoff, qw, basis, brow):
             nrm_out[q] = nrm
             wj[q] = qw[q] * J
     return pos, wj, nrm_out, Hq, Kq
+
+
+@nb.njit(cache=True, parallel=True)
+def laplacian_arrays(X, patch, psize, qoff, qw, basis, brow):
+    """(E, nmax, nmax) element matrices ∫ Δs N_a Δs N_b dS of the Laplace-Beltrami operator
+    of the basis functions (Loop's basis is C1, so the surface Laplacian of a basis function
+    is square integrable):
+
+        Δs N = g^ab (N_,ab - Γ^c_ab N_,c),   g^ab Γ^c_ab = (g^ab x_,ab)·a^c.
+
+    Assembled (⊗ I3) they are the principal part of the bending energy's Hessian,
+    E = (κ/2)∫|Δs x|² dS ≈ (κ/2) Xᵀ(K₂ ⊗ I3)X to leading order in a mesh-scale perturbation.
+    """
+    E = patch.shape[0]
+    nmax = patch.shape[1]
+    Le = np.zeros((E, nmax, nmax))
+    for e in nb.prange(E):
+        n = psize[e]
+        pe = patch[e]
+        d = np.empty((6, 3))
+        nrm = np.empty(3)
+        lap = np.empty(3)
+        a1 = np.empty(3)
+        a2 = np.empty(3)
+        ln = np.empty(nmax)
+        for q in range(qoff[e], qoff[e + 1]):
+            B = basis[brow[q]]
+            J, G11, G12, G22, _, _, _ = _fundamental_forms(X, pe, n, B, d, nrm)
+            for k in range(3):
+                a1[k] = G11 * d[1, k] + G12 * d[2, k]
+                a2[k] = G12 * d[1, k] + G22 * d[2, k]
+                lap[k] = G11 * d[3, k] + 2.0 * G12 * d[4, k] + G22 * d[5, k]
+            gam1 = lap @ a1
+            gam2 = lap @ a2
+            for a in range(n):
+                ln[a] = (G11 * B[3, a] + 2.0 * G12 * B[4, a] + G22 * B[5, a]
+                         - gam1 * B[1, a] - gam2 * B[2, a])
+            wJ = qw[q] * J
+            for a in range(n):
+                ca = wJ * ln[a]
+                for b in range(n):
+                    Le[e, a, b] += ca * ln[b]
+    return Le

@@ -121,6 +121,18 @@ class LoopOperator(SurfaceOperator):
         Ke = kernels.element_arrays(X, *self._args, self.kappa, False, False, False, True)[4]
         return self._mass_scatter(Ke)
 
+    def bending_hessian(self, points) -> sp.csr_matrix:
+        """(N, N) K₂ = ∫ Δs N_a Δs N_b dS of the limit surface: the principal part of the
+        bending energy's Hessian (κ K₂ ⊗ I3), which the semi-implicit schemes linearise the
+        force with (B = M⁻¹K₂). The mixed form K M⁻¹K of the finite-element operators
+        underestimates it on mesh-scale modes of the smooth Loop basis (K M⁻¹K is the
+        Hessian of the L² projection of Δs x onto the basis; generalized eigenvalues of K₂
+        against it up to 2.7 at 642 control points), and SBDF2 is unstable at large steps
+        where the true stiffness exceeds the implicit one by more than 1/3 (its Ca = 0
+        relaxation blew up: tests/test_dynamics.py)."""
+        X = self._check(points)
+        return self._mass_scatter(kernels.laplacian_arrays(X, *self._args))
+
     # -- limit surface ---------------------------------------------------------------------
     def surface_points(self, points) -> np.ndarray:
         """Limit positions of the control vertices, L X."""
