@@ -130,6 +130,25 @@ def test_near_field_preconditioner_bounds_the_iterations(level):
     assert _iterations(level, explicit=True) <= MAX_ITERATIONS
 
 
+def test_near_field_preconditioner_with_loops_own_hessian():
+    """Loop (162 control points): the sparse near-field system with Loop's bending Hessian
+    (no auxiliary w) preconditions the same saddle system as the dense LU: GMRES converges
+    within MAX_ITERATIONS and both give the same velocity to the GMRES tolerance."""
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.operators import make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    op = make_operator("loop", mesh)
+    X = op.fit_control_points(np.asarray(mesh.points))
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    fields = [VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
+                           dense_lu_max=m).solve_semi_implicit(X, 0.05) for m in (0, 10**6)]
+    assert fields[0].gmres_iterations <= MAX_ITERATIONS
+    v0, v1 = fields[0].velocity, fields[1].velocity
+    assert np.abs(v0 - v1).max() < 1e-6 * np.abs(v1).max()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("level", [4, 5])
 def test_near_field_preconditioner_bounds_the_iterations_fine(level):

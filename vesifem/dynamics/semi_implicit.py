@@ -26,7 +26,7 @@ system at an earlier step, made by one of two factorisers:
 
   The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
   absorbs the smooth remainder in a number of iterations that grows slowly with N
-  (tests/test_solvers.py asserts the bound from 162 to 10242 nodes).
+  (tests/test_bem_backends.py asserts the bound from 162 to 10242 nodes).
 """
 
 from __future__ import annotations
