@@ -105,21 +105,38 @@ def test_wall_shear_ca0375_stays_oblate_and_lifts_off(tmp_path):
     assert d["theta"][-1] > 0
 
 
+def _demo(operator: str, level: int, end: float) -> Scene:
+    """The README demo scene (v = 0.635, h0 = 1.1, Ca = 2, semi-implicit-2) at fixed
+    γ̇Δt = 0.05 with ``operator`` on the level-``level`` mesh."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    s = Scene.from_toml(Path(__file__).resolve().parents[1] / "demos" / "scenes" / "demo.toml")
+    return replace(s, shape=replace(s.shape, level=level),
+                   model=replace(s.model, operator=operator),
+                   time=replace(s.time, adaptive=False, end=end),
+                   output=replace(s.output, plots=False, vtu=False))
+
+
 def test_loop_and_dolfinx_transition_times_agree(tmp_path):
-    """t_tr with the Loop reference and with fem-p1-lumped on the same 642-node control mesh
-    (v = 0.635, h0 = 1.1, Ca = 2). Measured: Loop 5.0, fem-p1-lumped 4.8 (difference about
-    5 %, the size of the two operators' discretisation errors at this resolution). Loop runs
-    only to γ̇t = 6: later, the transition's prolate tip reaches a valence-5 vertex and the Loop
-    force there (which does not converge, see test_loop_operator) breaks the mesh at 642
-    nodes."""
+    """t_tr with the Loop reference and with fem-p1-lumped on the demo set-up at 642 nodes
+    agree within their combined discretisation error, each estimated by its own change from
+    162 to 642 nodes (for a method converging at order >= 1, the error at 642 nodes is at
+    most that change). Measured (2026-12-15): Loop 4.813 -> 4.569, fem-p1-lumped 4.716 ->
+    4.709; difference at 642 nodes 0.140 (3.0 %) against the bound 0.251. (Loop is
+    linearised with its own Hessian; before, SBDF2 was unstable with Loop at 642 control
+    points and this set-up did not transition by γ̇t = 6.) Loop runs to γ̇t = 7: at 642
+    control points its run ends at γ̇t ≈ 8.1 (a tip control point pulled toward the wall,
+    the open mesh-quality defect of Loop; README)."""
     tts = {}
     for op in ("loop", "fem-p1-lumped"):
-        s = scene(model={"wall": True, "height": 1.1, "ca": 2.0, "operator": op},
-                  shape={"relax_time": 0.5, "relax_dt": 0.02},
-                  time={"dt": 0.05, "end": 6.0}, output={"every": 0.25})
-        tts[op] = run(s, out=tmp_path / op, progress=False).summary["transition_time"]
-    assert None not in tts.values()
-    assert abs(tts["loop"] - tts["fem-p1-lumped"]) < 0.15 * tts["loop"], tts
+        for level in (2, 3):
+            res = run(_demo(op, level, 7.0), out=tmp_path / f"{op}{level}", progress=False)
+            assert res.summary["status"] == "completed"
+            tts[op, level] = res.summary["transition_time"]
+    assert None not in tts.values(), tts
+    bound = sum(abs(tts[op, 3] - tts[op, 2]) for op in ("loop", "fem-p1-lumped"))
+    assert abs(tts["loop", 3] - tts["fem-p1-lumped", 3]) <= bound, tts
 
 
 def _tank_treading(level, ca, wall, flip_angle, end):
