@@ -13,8 +13,10 @@ fluid; Loop control points with the velocity coefficients). ``dt`` is in simulat
   dt |∂v/∂X| small, so its step limit scales like the explicit schemes' (the h³ bending
   stiffness) and is smaller still: measured ≈ 1/6 of Euler's (demos/demo_stability.py, 162
   and 642 nodes); its gain is second-order accuracy.
-* ``semi-implicit``: bending force linearised at X_n with the discrete bi-Laplacian of the
-  current surface and solved implicitly together with the tension constraint
+* ``semi-implicit``: bending force linearised at X_n with the principal part of the bending
+  Hessian of the current surface (the operator's own, Loop, or the mixed bi-Laplacian
+  M⁻¹KM⁻¹K; :mod:`vesifem.dynamics.semi_implicit`) and solved implicitly together with the
+  tension constraint
   (:meth:`VesicleModel.solve_semi_implicit`); first order, the step is limited by accuracy,
   not by the h³ stiffness.
 * ``semi-implicit-2``: variable-step semi-implicit BDF2 (SBDF2). With ω = dt_n/dt_{n-1},
