@@ -201,8 +201,9 @@ def laplacian_arrays(X, patch, psize, qoff, qw, basis, brow):
 
         Δs N = g^ab (N_,ab - Γ^c_ab N_,c),   g^ab Γ^c_ab = (g^ab x_,ab)·a^c.
 
-    Assembled (⊗ I3) they are the principal part of the bending energy's Hessian,
-    E = (κ/2)∫|Δs x|² dS ≈ (κ/2) Xᵀ(K₂ ⊗ I3)X to leading order in a mesh-scale perturbation.
+    Assembled into K₂, E = (κ/2)∫|Δs x|² dS = (κ/2) Σ_k X_kᵀK₂X_k exactly (Δs x = -2H n),
+    and κ K₂ ⊗ I3 is the principal part of E's Hessian (what the change of the metric
+    adds is of lower order in a mesh-scale perturbation).
     """
     E = patch.shape[0]
     nmax = patch.shape[1]
