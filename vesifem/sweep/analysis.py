@@ -254,7 +254,7 @@ def volume_fits(rows: list[dict]) -> list[dict]:
 
 # -- figures ---------------------------------------------------------------------------------
 
-def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
+def _plots(rows, table, fits, out: Path) -> list[Path]:
     import matplotlib as mpl
 
     mpl.use("Agg")
@@ -343,7 +343,7 @@ def _plots(rows, table, fits, sweep_dir: Path, out: Path) -> list[Path]:
     plt.close(fig)
 
     written += _volume_plot(rows, out, plt)
-    written += _lift_plots(rows, sweep_dir, out, plt)
+    written += _lift_plots(rows, out, plt)
     return written
 
 
@@ -373,14 +373,14 @@ def _volume_plot(rows, out: Path, plt) -> list[Path]:
     return [path]
 
 
-def _lift_plots(rows, sweep_dir: Path, out: Path, plt) -> list[Path]:
+def _lift_plots(rows, out: Path, plt) -> list[Path]:
     """h(γ̇t) and the lift velocity dh/d(γ̇t) against h of every wall case (Fig. 5)."""
     from vesifem.dynamics.outputs import read_diagnostics
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     any_ = False
     for r in sorted(rows, key=lambda r: (_key(r), float(r["ca"]))):
-        d = Path(r.get("sweep_dir", sweep_dir)) / "cases" / r["case"] / "diagnostics.csv"
+        d = Path(r["sweep_dir"]) / "cases" / r["case"] / "diagnostics.csv"
         if r.get("wall") != "true" or not d.is_file():
             continue
         diag = read_diagnostics(d)
@@ -449,15 +449,14 @@ def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
     Raises:
         AnalysisError: nothing to analyze, or several directories and no ``out``.
     """
-    many = not isinstance(sweep_dirs, (str, Path)) and len(sweep_dirs) > 1
-    if many and out is None:
+    dirs = [Path(sweep_dirs)] if isinstance(sweep_dirs, (str, Path)) else \
+        [Path(d) for d in sweep_dirs]
+    if len(dirs) > 1 and out is None:
         raise AnalysisError("several sweep directories need --out")
-    first = Path(sweep_dirs) if isinstance(sweep_dirs, (str, Path)) else Path(sweep_dirs[0])
-    rows, brackets = load_sweeps(sweep_dirs)
-    sweep_dir = first
+    rows, brackets = load_sweeps(dirs)
     if "ca" not in (rows[0] if rows else {}):
         raise AnalysisError("the sweep varies no Ca (model.ca): nothing to fit")
-    out = out or sweep_dir / "analysis"
+    out = out or dirs[0] / "analysis"
     out.mkdir(parents=True, exist_ok=True)
     table, fits = threshold_table(rows, brackets)
     written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits),
@@ -469,5 +468,5 @@ def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
         f"{seconds / 3600:.2f} worker-hours of run time (wall seconds of every case, all its "
         "processes, one thread per worker).\n")
     written.append(out / "comparison.md")
-    written += _plots(rows, table, fits, sweep_dir, out)
+    written += _plots(rows, table, fits, out)
     return [p for p in written if p.exists()]
