@@ -129,12 +129,8 @@ class VesicleModel:
         self.volume_constraint = bool(volume_constraint)
         self.reference_volume: float | None = None
         self.dense_lu_max = int(dense_lu_max)
-        if self.bem.n_dofs <= self.dense_lu_max:
-            self.preconditioner = LaggedFactorisation(factorise=dense_lu)
-        else:  # a sparse LU is cheap: refactorise every step once GMRES needs > 30
-            self.preconditioner = LaggedFactorisation(refactor_every=10,
-                                                      refactor_iterations=30,
-                                                      factorise=near_field_lu)
+        self.preconditioner = LaggedFactorisation(
+            factorise=dense_lu if self.bem.n_dofs <= self.dense_lu_max else near_field_lu)
 
     # -- pieces --------------------------------------------------------------------------------
     def collocation_points(self, X: np.ndarray) -> np.ndarray:

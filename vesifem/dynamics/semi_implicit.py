@@ -173,12 +173,31 @@ def near_field_lu(system: SaddleSystem):
     return solve
 
 
+def factorisation_cost(size: int) -> float:
+    """Price of one factorisation of a (size)² saddle system in GMRES iterations.
+
+    An empirical model, 10 size^{1/3}: measured on one core of the reference machine (the
+    sweep's set-up, wall shear at h0 = 1.1, oblate v = 0.635, fem-p1-lumped, dense LU), a
+    factorisation costs 0.80 s against 0.0057 s per iteration at 642 nodes (size 2569: 140
+    iterations) and 24.8 s against 0.113 s at 2562 nodes (size 10249: 220). The dense LU is
+    compute-bound and an iteration memory-bound, so the ratio grows more slowly than the
+    size. A deterministic count, not a timing, so that a resumed run makes the same choices
+    as an uninterrupted one.
+
+    Args:
+        size: unknowns of the saddle system (3N + n_c).
+    """
+    return 10.0 * float(size) ** (1.0 / 3.0)
+
+
 @dataclass
 class _Factorisation:
     solve: Callable[[np.ndarray], np.ndarray]
     dt: float
     n: int
+    cost: float
     age: int = 0
+    iterations: int = 0
 
 
 class LaggedFactorisation:
@@ -188,26 +207,35 @@ class LaggedFactorisation:
     One factorisation serves every step size within a factor ``dt_ratio`` of its own (GMRES
     absorbs the difference in a few iterations), so that the two step sizes of
     ``semi-implicit-2`` (dt and dt/2) and the slowly varying steps of adaptive stepping reuse
-    at most ``keep`` factorisations instead of factorising at every change. A factorisation is
-    rebuilt after ``refactor_every`` uses, when a solve with it needed more than
-    ``refactor_iterations`` GMRES iterations, or after :meth:`invalidate` (the run calls it at
-    every checkpoint, so that a resumed run refactorises at the same step as an uninterrupted
-    one and ends bitwise identically).
+    at most ``keep`` factorisations instead of factorising at every change.
+
+    When to refactorise is a rent-or-buy choice: a stale factorisation costs GMRES iterations
+    that grow as the geometry moves away from it, a new one costs ``cost(size)`` iterations'
+    worth of work (:func:`factorisation_cost`). A factorisation is retired once the GMRES
+    iterations of its solves add up to its price (for iteration counts that grow linearly
+    with its age this is the cycle length of least total cost, and never worse than twice
+    the best choice in hindsight), after a solve that needed more than ``max_iterations``
+    (the GMRES restart length), after ``refactor_every`` uses, or after :meth:`invalidate`
+    (the run calls it at every checkpoint, so that a resumed run refactorises at the same step
+    as an uninterrupted one and ends bitwise identically).
 
     Args:
         refactor_every: uses of one factorisation before it is rebuilt.
-        refactor_iterations: GMRES iterations beyond which it is rebuilt.
+        max_iterations: GMRES iterations of one solve beyond which it is rebuilt.
         dt_ratio: largest ratio of step sizes one factorisation serves.
         keep: factorisations kept at most.
         factorise: SaddleSystem -> solve function of the preconditioner.
+        cost: system size -> price of a factorisation in GMRES iterations.
     """
 
-    def __init__(self, refactor_every: int = 20, refactor_iterations: int = 8,
+    def __init__(self, refactor_every: int = 100, max_iterations: int = 40,
                  dt_ratio: float = 1.5, keep: int = 2,
-                 factorise: Callable[[SaddleSystem], Callable] = dense_lu):
+                 factorise: Callable[[SaddleSystem], Callable] = dense_lu,
+                 cost: Callable[[int], float] = factorisation_cost):
         self.factorise = factorise
+        self.cost = cost
         self.refactor_every = int(refactor_every)
-        self.refactor_iterations = int(refactor_iterations)
+        self.max_iterations = int(max_iterations)
         self.dt_ratio = float(dt_ratio)
         self.keep = int(keep)
         self._entries: list[_Factorisation] = []
@@ -236,7 +264,8 @@ class LaggedFactorisation:
             self._entries = [e for e in self._entries
                              if not (e.n == system.n and max(dt / e.dt, e.dt / dt)
                                      <= self.dt_ratio * (1 + 1e-12))]
-            entry = _Factorisation(self.factorise(system), dt, system.n)
+            entry = _Factorisation(self.factorise(system), dt, system.n,
+                                   float(self.cost(system.size)))
             self._entries = (self._entries + [entry])[-self.keep:]
             self.factorisations += 1
         self._current = entry
@@ -249,10 +278,12 @@ class LaggedFactorisation:
         self._current = None
 
     def record(self, iterations: int) -> None:
-        """Count one use of the current factorisation; retire it if it needed too many
-        iterations."""
+        """Count one use of the current factorisation and its GMRES iterations; retire it
+        once they have paid for a new one, or if this solve needed too many."""
         if self._current is None:
             return
-        self._current.age += 1
-        if iterations > self.refactor_iterations:
-            self._current.age = self.refactor_every
+        e = self._current
+        e.age += 1
+        e.iterations += int(iterations)
+        if e.iterations >= e.cost or iterations > self.max_iterations:
+            e.age = self.refactor_every

@@ -1,0 +1,108 @@
+"""Refactorisation policies of the semi-implicit saddle solve (not a test).
+
+The paper's set-up (oblate v = 0.635 at h0 = 1.1, wall shear Ca = 2, fem-p1-lumped,
+semi-implicit, fixed dt), ``--steps`` steps per case, each case in its own subprocess on one
+thread (as a sweep worker runs), with two policies of
+:class:`vesifem.dynamics.semi_implicit.LaggedFactorisation`:
+
+* ``rent-or-buy``: the default, retire a factorisation once its GMRES iterations add up to
+  the price of a new one (:func:`~vesifem.dynamics.semi_implicit.factorisation_cost`);
+* ``fixed``: the policy before it, retire after 20 uses or after one solve of more than 8
+  iterations.
+
+Writes benchmarks/output/bench_refactor.csv: s/step (everything after the operator set-up),
+solve and factorisation seconds, GMRES iterations, factorisations.
+
+Run: ``.venv/bin/python benchmarks/bench_refactor.py [--levels 3 4] [--steps 20]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).parent / "output"
+POLICIES = ("rent-or-buy", "fixed")
+
+
+def case(level: int, steps: int, policy: str, dt: float) -> dict:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_backends import _shape
+
+    from vesifem.bem import BemOptions
+    from vesifem.dynamics import semi_implicit as si
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.operators import make_operator
+
+    mesh, P = _shape(level)
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
+                         volume_constraint=True, bem_options=BemOptions(backend="auto"))
+    pre = model.preconditioner
+    if policy == "fixed":
+        pre = si.LaggedFactorisation(refactor_every=20, max_iterations=8,
+                                     cost=lambda size: float("inf"), factorise=pre.factorise)
+        model.preconditioner = pre
+    factorise = pre.factorise
+    spent = []
+
+    def timed(system):
+        t0 = time.perf_counter()
+        solve = factorise(system)
+        spent.append(time.perf_counter() - t0)
+        return solve
+
+    pre.factorise = timed
+    X = P.copy()
+    its, solve = [], []
+    t_start = time.perf_counter()
+    for _ in range(steps):
+        vf = model.solve_semi_implicit(X, dt)
+        X = X + dt * vf.velocity
+        its.append(vf.gmres_iterations)
+        solve.append(vf.timings["tension"])
+    total = time.perf_counter() - t_start
+    return dict(nodes=P.shape[0], policy=policy, dt=dt, steps=steps, s_per_step=total / steps,
+                solve_s_per_step=float(np.sum(solve)) / steps,
+                factorise_s_median=float(np.median(spent)), factorisations=len(spent),
+                gmres_median=float(np.median(its)), gmres_max=int(max(its)),
+                gmres_total=int(sum(its)))
+
+
+def main(levels, steps, dt):
+    from vesifem.io.tables import write_csv
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+               MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    rows = []
+    for level in levels:
+        for policy in POLICIES:
+            r = subprocess.run([sys.executable, __file__, "--case", str(level), str(steps),
+                                policy, str(dt)], capture_output=True, text=True, env=env)
+            if r.returncode != 0:
+                print(r.stderr[-2000:])
+                continue
+            rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+            print(json.dumps(rows[-1]), flush=True)
+            write_csv(OUT / "bench_refactor.csv", rows)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--case":
+        print(json.dumps(case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
+                              float(sys.argv[5]))))
+    else:
+        ap = argparse.ArgumentParser(description=__doc__)
+        ap.add_argument("--levels", type=int, nargs="+", default=[3, 4])
+        ap.add_argument("--steps", type=int, default=20)
+        ap.add_argument("--dt", type=float, default=0.025)
+        a = ap.parse_args()
+        main(a.levels, a.steps, a.dt)

@@ -1,0 +1,109 @@
+"""The rent-or-buy refactorisation policy of the lagged saddle-system preconditioner.
+
+The policy (``LaggedFactorisation``) retires a factorisation once the GMRES iterations of its
+solves add up to the price of a new one. For an iteration count that grows linearly with the
+age of the factorisation, it_k = c k, a cycle of m solves costs R + c m²/2, least per solve at
+m = √(2R/c), which is exactly where the accumulated iterations reach R; for any sequence the
+rule costs at most twice the best choice in hindsight (the ski-rental bound). Both are checked
+on synthetic iteration counts against the best fixed cycle length found by enumeration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from vesifem.dynamics.semi_implicit import LaggedFactorisation, factorisation_cost
+
+
+@dataclass(frozen=True)
+class _System:  # what the policy reads of a SaddleSystem
+    n: int = 10
+    size: int = 41
+
+
+def _policy(price: float, **kw) -> LaggedFactorisation:
+    return LaggedFactorisation(factorise=lambda system: (lambda r: r), cost=lambda size: price,
+                               **kw)
+
+
+def _simulate(price: float, iterations, steps: int) -> tuple[float, int]:
+    """Total cost (iterations + price per factorisation) of ``steps`` solves whose iteration
+    count is ``iterations(age)`` (age: solves since the factorisation, 0 for the first)."""
+    pre = _policy(price, refactor_every=10**6, max_iterations=10**6)
+    total, age = 0.0, 0
+    for _ in range(steps):
+        _, fresh = pre.preconditioner(_System(), 0.1)
+        age = 0 if fresh else age + 1
+        it = iterations(age)
+        total += it
+        pre.record(it)
+    return total + price * pre.factorisations, pre.factorisations
+
+
+def _best_fixed_cycle(price: float, iterations, steps: int) -> float:
+    best = np.inf
+    for m in range(1, steps + 1):
+        total = 0.0
+        for k in range(steps):
+            total += iterations(k % m)
+        best = min(best, total + price * -(-steps // m))
+        if m > 1 and total > best:
+            break
+    return best
+
+
+def test_a_factorisation_is_retired_when_its_iterations_pay_for_a_new_one():
+    pre = _policy(50.0)
+    _, fresh = pre.preconditioner(_System(), 0.1)
+    assert fresh
+    for it in (1, 10, 15, 20):  # 46 < 50
+        pre.record(it)
+        assert not pre.preconditioner(_System(), 0.1)[1]
+    pre.record(10)  # 56 >= 50
+    assert pre.preconditioner(_System(), 0.1)[1]
+    assert pre.factorisations == 2
+
+
+def test_one_slow_solve_or_a_far_step_size_refactorises():
+    pre = _policy(1e9, max_iterations=40)
+    pre.preconditioner(_System(), 0.1)
+    pre.record(41)
+    assert pre.preconditioner(_System(), 0.1)[1]
+    pre.record(5)
+    assert not pre.preconditioner(_System(), 0.14)[1]  # within dt_ratio 1.5
+    pre.record(5)
+    assert pre.preconditioner(_System(), 0.2)[1]  # a second one for the other step size
+    pre.record(5)
+    assert not pre.preconditioner(_System(), 0.1)[1]  # both kept (keep = 2)
+    pre.invalidate()
+    assert pre.preconditioner(_System(), 0.1)[1]
+
+
+@pytest.mark.parametrize("price,slope", [(140.0, 1.5), (220.0, 1.3), (60.0, 4.0)])
+def test_linear_growth_costs_what_the_best_cycle_costs(price, slope):
+    def iterations(age):
+        return 1 if age == 0 else 10 + slope * age  # measured shape: a jump, then linear
+
+    steps = 400
+    cost, _ = _simulate(price, iterations, steps)
+    best = _best_fixed_cycle(price, iterations, steps)
+    assert cost <= 1.1 * best
+
+
+@pytest.mark.parametrize("jump", [5.0, 40.0, 200.0])
+def test_any_growth_costs_at_most_the_ski_rental_bound(jump):
+    def iterations(age):  # flat, then a jump: the worst case of rent or buy
+        return 1 if age == 0 else (3.0 if age < 6 else jump)
+
+    price = 100.0
+    cost, _ = _simulate(price, iterations, 300)
+    assert cost <= (2.0 + jump / price) * _best_fixed_cycle(price, iterations, 300)
+
+
+def test_the_price_grows_with_the_system_as_measured():
+    # the docstring's measurements: 0.80 s / 0.0057 s at size 2569, 24.8 s / 0.113 s at 10249
+    assert factorisation_cost(2569) == pytest.approx(0.80 / 0.0057, rel=0.1)
+    assert factorisation_cost(10249) == pytest.approx(24.8 / 0.113, rel=0.1)
