@@ -263,6 +263,12 @@ def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
     assert (out / "results.csv").read_text() == before
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert "flip_angle" in json.loads((out / "sweep.json").read_text())["base"]["model"]
+    # so is the sweep on another number of workers
+    stored = json.loads((out / "sweep.json").read_text())
+    stored["cluster"]["workers"] += 3
+    (out / "sweep.json").write_text(json.dumps(stored))
+    run_sweep(spec, out, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     # a different value is another sweep
     stored["base"]["model"]["flip_angle"] = 25.0
     (out / "sweep.json").write_text(json.dumps(stored))

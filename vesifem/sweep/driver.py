@@ -227,18 +227,27 @@ def run_sweep(spec: SweepSpec, out, scheduler: str | None = None,
 
 def _check_directory(spec: SweepSpec, out: Path) -> None:
     """Store the sweep in ``out`` or check that it is the one stored there (a sweep stored
-    before a scene key was added to vesifem is the same sweep if that key has its default)."""
+    before a scene key was added to vesifem is the same sweep if that key has its default;
+    the [cluster] section says how the cases run, not which, and may change)."""
     import json
 
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "sweep.json"
-    mine = json.dumps(spec.to_dict(), sort_keys=True, default=list)
-    if stored.exists() and stored.read_text() != mine:
+    mine = spec.to_dict()
+    if stored.exists():
         old = _with_scene_defaults(json.loads(stored.read_text()))
-        if json.dumps(old, sort_keys=True, default=list) != mine:
+        if _identity(old) != _identity(mine):
             raise SweepError(f"{out} holds another sweep (sweep.json differs); use a new "
                              "--out directory")
-    atomic_write(stored, mine)
+    atomic_write(stored, json.dumps(mine, sort_keys=True, default=list))
+
+
+def _identity(sweep: dict) -> str:
+    """What makes two stored sweeps the same: everything but [cluster]."""
+    import json
+
+    return json.dumps({k: v for k, v in sweep.items() if k != "cluster"}, sort_keys=True,
+                      default=list)
 
 
 def _with_scene_defaults(sweep: dict) -> dict:
