@@ -107,3 +107,31 @@ def test_the_price_grows_with_the_system_as_measured():
     # the docstring's measurements: 0.80 s / 0.0057 s at size 2569, 24.8 s / 0.113 s at 10249
     assert factorisation_cost(2569) == pytest.approx(0.80 / 0.0057, rel=0.1)
     assert factorisation_cost(10249) == pytest.approx(24.8 / 0.113, rel=0.1)
+
+
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "loop"])
+def test_saddle_matvec_is_the_dense_system(operator, rng):
+    """The matrix-free product that GMRES uses (one single-layer product per iteration) is
+    the dense saddle matrix that the LU factorises: mixed K M⁻¹K form (finite elements) and
+    the operator's own Hessian (Loop), wall, volume constraint, 162 nodes."""
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.dynamics.semi_implicit import SaddleSystem
+    from vesifem.operators import MassSolver, make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    op = make_operator(operator, mesh)
+    X = np.asarray(mesh.points).copy()
+    if operator == "loop":
+        X = op.fit_control_points(X)
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
+    state = op.evaluate(X)
+    C, _ = model.constraints(X, state)
+    system = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
+                          MassSolver(state.mass, method="direct"), C, model.values3, 0.05,
+                          op.bending_hessian(X))
+    assert (system.H is None) == (operator != "loop")
+    z = rng.normal(size=system.size)
+    A = system.dense()
+    assert np.abs(system.matvec(z) - A @ z).max() <= 1e-12 * np.abs(A).max() * np.abs(z).sum()

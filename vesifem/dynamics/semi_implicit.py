@@ -91,8 +91,9 @@ class SaddleSystem:
 
     def matvec(self, z: np.ndarray) -> np.ndarray:
         v, g = self.split(z)
-        top = (self.L3 @ z[: 3 * self.n] + self.dt_kappa * (self.G @ self.bilaplacian(v).ravel())
-               - self.G @ self.tension_force(g).ravel())
+        # one single-layer product per iteration: G (dt κ B v - f^γ)
+        load = self.dt_kappa * self.bilaplacian(v) - self.tension_force(g)
+        top = self.L3 @ z[: 3 * self.n] + self.G @ load.ravel()
         return np.concatenate([top, self.D @ z[: 3 * self.n]])
 
     def operator(self) -> sla.LinearOperator:
