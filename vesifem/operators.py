@@ -260,8 +260,11 @@ class OperatorTraits:
             operator's geometric accuracy (not for 6-node meshes: the vertices move at the
             accuracy of the coarse vertex mesh, measured 0.3 % in area, where P2 is at 1e-5).
         edge_flips: whether the operator can be rebuilt on the same nodes with flipped edges
-            (:mod:`vesifem.geometry.flips`): the flat P1 meshes; not Loop (the control mesh
-            defines the limit surface) nor 6-node meshes (a flip would need new edge nodes).
+            (:mod:`vesifem.geometry.flips`): the flat P1 meshes; not 6-node meshes (a flip
+            would need new edge nodes) nor Loop: a flip on a regular control mesh makes two
+            valence-5 and two valence-7 vertices that share a triangle, which the patch
+            evaluation refuses (tried with refitted control points: the demo at 642 control
+            points stopped at γ̇t 4.75, after 298 flips, on that check).
     """
 
     mesh_order: int = 1
