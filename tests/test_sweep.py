@@ -355,6 +355,8 @@ def test_analyze_writes_the_threshold_table_and_figures(quick_sweep, tmp_path):
     written = analyze(out, tmp_path / "a")
     names = {p.name for p in written}
     assert {"ca_c.csv", "comparison.md", "ttr_vs_ca.png", "phase_diagram.png"} <= names
+    lift = read_csv(tmp_path / "a" / "lift.csv") if "lift.csv" in names else []
+    assert len(lift) == sum(r["wall"] == "true" for r in read_csv(out / "results.csv"))
     table = read_csv(tmp_path / "a" / "ca_c.csv")
     (bis,) = [t for t in table if t["method"].startswith("bisection")]
     (fit,) = [t for t in table if t["method"].startswith("fit")]
@@ -434,3 +436,19 @@ def test_sweep_on_an_existing_scheduler(quick_sweep, tmp_path):
         rows = run_sweep(spec, out, scheduler=cluster.scheduler_address, progress=False)
     assert [r["status"] for r in rows] == ["completed"]
     assert rows[0]["t_tr"] == float(ref["t_tr"])
+
+
+def test_lift_readings_recover_a_known_power_law():
+    """lift.csv's readings on a synthetic migration h(t) whose lift velocity is the far-field
+    law u = c h^-2 (Smart & Leighton 1991): the interpolated velocity at a height and the
+    fitted decay exponent recover c/h² and -2 to the interpolation error of the rows."""
+    from vesifem.sweep.analysis import decay_exponent, lift_at
+
+    c = 0.1
+    t = np.linspace(0.0, 200.0, 801)
+    h = np.cbrt(1.1**3 + 3 * c * t)  # dh/dt = c / h²
+    u = c / h**2
+    assert lift_at(h, u, 1.3) == pytest.approx(c / 1.69, rel=1e-4)
+    assert math.isnan(lift_at(h, u, 10.0))
+    assert decay_exponent(h, u, 1.8) == pytest.approx(-2.0, abs=1e-9)
+    assert math.isnan(decay_exponent(h[:3], u[:3], 1.0))

@@ -375,17 +375,9 @@ def _volume_plot(rows, out: Path, plt) -> list[Path]:
 
 def _lift_plots(rows, out: Path, plt) -> list[Path]:
     """h(γ̇t) and the lift velocity dh/d(γ̇t) against h of every wall case (Fig. 5)."""
-    from vesifem.dynamics.outputs import read_diagnostics
-
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     any_ = False
-    for r in sorted(rows, key=lambda r: (_key(r), float(r["ca"]))):
-        d = Path(r["sweep_dir"]) / "cases" / r["case"] / "diagnostics.csv"
-        if r.get("wall") != "true" or not d.is_file():
-            continue
-        diag = read_diagnostics(d)
-        if diag["t"].size < 3:
-            continue
+    for r, diag in _wall_cases(rows):
         any_ = True
         kind = r.get("kind", "")
         lab = f"v={_key(r)[0]:g} Ca={float(r['ca']):.3g}" + (f" {kind}" if kind else "")
@@ -405,6 +397,59 @@ def _lift_plots(rows, out: Path, plt) -> list[Path]:
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return [path]
+
+
+LIFT_HEIGHTS = (1.3, 2.0)  # h / R0 where lift.csv reads the lift velocity (Fig. 5)
+FAR_HEIGHT = 1.8           # h / R0 above which lift.csv fits the decay exponent
+
+
+def _wall_cases(rows):
+    """(row, diagnostics) of every wall case with at least three output rows."""
+    from vesifem.dynamics.outputs import read_diagnostics
+
+    for r in sorted(rows, key=lambda r: (_key(r), r.get("kind", ""), float(r["ca"]))):
+        d = Path(r["sweep_dir"]) / "cases" / r["case"] / "diagnostics.csv"
+        if r.get("wall") != "true" or not d.is_file():
+            continue
+        diag = read_diagnostics(d)
+        if diag["t"].size >= 3:
+            yield r, diag
+
+
+def lift_at(height: np.ndarray, velocity: np.ndarray, h: float) -> float:
+    """The lift velocity where the height first reaches ``h`` (linear interpolation between
+    output rows), NaN if it never does."""
+    idx = np.flatnonzero(height >= h)
+    if idx.size == 0 or idx[0] == 0:
+        return float("nan")
+    i = idx[0]
+    w = (h - height[i - 1]) / (height[i] - height[i - 1])
+    return float(velocity[i - 1] + w * (velocity[i] - velocity[i - 1]))
+
+
+def decay_exponent(height: np.ndarray, velocity: np.ndarray, h_min: float) -> float:
+    """p of the least-squares fit velocity ∝ h^p over the rows with h >= h_min (far field:
+    p = -2, Smart & Leighton 1991; NaN with fewer than 4 such rows)."""
+    keep = (height >= h_min) & (velocity > 0)
+    if keep.sum() < 4:
+        return float("nan")
+    return float(np.polyfit(np.log(height[keep]), np.log(velocity[keep]), 1)[0])
+
+
+def lift_table(rows: list[dict]) -> list[dict]:
+    """One row per wall case: the lift velocity dh/d(γ̇t) (units γ̇R0) at the heights
+    ``LIFT_HEIGHTS``, the decay exponent above ``FAR_HEIGHT`` and the last height."""
+    out = []
+    for r, diag in _wall_cases(rows):
+        h, u = diag["height"][1:], diag["lift_velocity"][1:]
+        row = {"v": _key(r)[0], "ca": float(r["ca"]), "kind": r.get("kind", ""),
+               "group": r["group"], "t_tr": _num(r.get("t_tr"))}
+        for H in LIFT_HEIGHTS:
+            row[f"lift_at_h{H:g}"] = lift_at(h, u, H)
+        row["decay_exponent"] = decay_exponent(h, u, FAR_HEIGHT)
+        row["h_final"], row["t_final"] = float(h[-1]), float(diag["t"][-1])
+        out.append(row)
+    return out
 
 
 def _write(path: Path, rows: list[dict]) -> Path:
@@ -460,7 +505,8 @@ def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     table, fits = threshold_table(rows, brackets)
     written = [_write(out / "ca_c.csv", table), _write(out / "fits.csv", fits),
-               _write(out / "ttr_vs_v.csv", volume_fits(rows))]
+               _write(out / "ttr_vs_v.csv", volume_fits(rows)),
+               _write(out / "lift.csv", lift_table(rows))]
     seconds = sum(_num(r.get("seconds")) for r in rows if math.isfinite(_num(r.get("seconds"))))
     done = sum(r["status"] == "completed" for r in rows)
     (out / "comparison.md").write_text(
