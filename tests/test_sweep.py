@@ -277,6 +277,30 @@ def test_rerunning_a_finished_sweep_runs_nothing(quick_sweep):
     (out / "sweep.json").write_text(json.dumps(spec.to_dict(), sort_keys=True, default=list))
 
 
+def test_a_restarted_sweep_reads_its_finished_cases_back_first(quick_sweep, tmp_path):
+    """Finished cases are read back by the driver itself, before any case is submitted, so
+    that a restarted sweep's table holds them from its start (not when a worker gets to
+    them): the finished quick sweep (a bisection) needs no worker at all and gives the same
+    table; with one case unfinished, that case is the one to run, the others are read."""
+    from vesifem.io.tables import read_csv
+    from vesifem.sweep.driver import SweepRun
+
+    spec, out = quick_sweep
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    table = read_csv(copy / "results.csv")
+    (copy / "results.csv").unlink()
+    sr = SweepRun(spec, copy)
+    assert [sr.ready(g) for g in sr.groups] == [([], len(table))]
+    assert read_csv(copy / "results.csv") == table
+    last = sorted((copy / "cases").iterdir())[-1]
+    (last / "summary.json").unlink()
+    sr = SweepRun(spec, copy)
+    (to_run, n_read), = [sr.ready(g) for g in sr.groups]
+    assert len(to_run) == 1 and sr.case_dir(sr.groups[0], to_run[0]) == last
+    assert 1 <= n_read < len(table)
+
+
 def test_interrupted_sweep_resumes_to_the_same_table(quick_sweep, tmp_path):
     """A case left mid-run (checkpoint, summary "interrupted") is resumed, not restarted,
     and ends with the same row as in the uninterrupted sweep (one case of it: Ca = 2, left

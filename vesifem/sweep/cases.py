@@ -84,8 +84,9 @@ def relax_shape(shape_dir: str, relax_scene: dict, base_dir: str = ".") -> dict:
     """
     out = Path(shape_dir)
     info = out / "shape.json"
-    if info.exists():
-        return json.loads(info.read_text())
+    cached = cached_shape(out)
+    if cached is not None:
+        return cached
     res = _run_dir(out, relax_scene, base_dir)
     if res["status"] != "completed":
         return {"status": "failed", "file": "", "energy_8pi": math.nan, "rate": math.nan,
@@ -102,6 +103,12 @@ def relax_shape(shape_dir: str, relax_scene: dict, base_dir: str = ".") -> dict:
                        out.name, rate, tol, t[-1])
     atomic_write(info, json.dumps(result, indent=1))
     return result
+
+
+def cached_shape(shape_dir: Path) -> dict | None:
+    """The result of :func:`relax_shape` for a relaxation that has finished, else None."""
+    info = Path(shape_dir) / "shape.json"
+    return json.loads(info.read_text()) if info.exists() else None
 
 
 def with_shape(scene: dict, shape: dict) -> dict:

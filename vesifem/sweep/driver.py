@@ -102,6 +102,39 @@ class SweepRun:
             len(b.also)
         return per * len(self.groups)
 
+    def read_back(self, group: Group, value: float | None) -> dict | None:
+        """The results row of a case that finished in an earlier run of the sweep (read
+        here, without a worker, so that a restarted sweep's table holds every finished case
+        from its start), or None: the case is to run or resume, or its shape is not cached."""
+        d = self.case_dir(group, value)
+        if cases.previous_outcome(d) is None:
+            return None
+        shape = self.shape_for(group)
+        result = None if shape is None else cases.cached_shape(Path(shape[0]))
+        if shape is not None and result is None:
+            return None
+        return cases.run_case(str(d), self.spec.scene_dict(group.point, value), result,
+                              self.spec.base_dir)
+
+    def ready(self, group: Group) -> tuple[list[float | None], int]:
+        """The group's values to submit now, after recording those finished in an earlier
+        run (:meth:`read_back`; a bisection moves on through every round that finished
+        before); and how many were read back."""
+        to_run: list[float | None] = []
+        n_read = 0
+        values = self.take_next(group)
+        while values:
+            for value in values:
+                group.submitted.add(value)
+                row = self.read_back(group, value)
+                if row is None:
+                    to_run.append(value)
+                else:
+                    self.record(group, value, row)
+                    n_read += 1
+            values = [] if to_run or self.spec.bisect is None else self.take_next(group)
+        return to_run, n_read
+
     # -- results ----------------------------------------------------------------------------
     def record(self, group: Group, value: float | None, row: dict) -> None:
         o = self.spec.overrides(group.point, value)
@@ -190,21 +223,25 @@ def run_sweep(spec: SweepSpec, out, scheduler: str | None = None,
         pending = as_completed()
 
         def submit(group: Group) -> None:
-            for value in sr.take_next(group):
-                group.submitted.add(value)
-                shape = sr.shape_for(group)
-                dep = None
-                if shape is not None:
-                    if shape[0] not in shapes:
-                        shapes[shape[0]] = client.submit(cases.relax_shape, shape[0], shape[1],
-                                                         spec.base_dir, key=f"shape-{shape[0]}",
-                                                         pure=False)
-                    dep = shapes[shape[0]]
-                d = sr.case_dir(group, value)
-                fut = client.submit(cases.run_case, str(d), spec.scene_dict(group.point, value),
-                                    dep, spec.base_dir, key=f"case-{d}", pure=False)
-                futures[fut] = (group, value)
-                pending.add(fut)
+            to_run, n_read = sr.ready(group)
+            bar.update(n_read)
+            for value in to_run:
+                submit_case(group, value)
+
+        def submit_case(group: Group, value: float | None) -> None:
+            shape = sr.shape_for(group)
+            dep = None
+            if shape is not None:
+                if shape[0] not in shapes:
+                    shapes[shape[0]] = client.submit(cases.relax_shape, shape[0], shape[1],
+                                                     spec.base_dir, key=f"shape-{shape[0]}",
+                                                     pure=False)
+                dep = shapes[shape[0]]
+            d = sr.case_dir(group, value)
+            fut = client.submit(cases.run_case, str(d), spec.scene_dict(group.point, value),
+                                dep, spec.base_dir, key=f"case-{d}", pure=False)
+            futures[fut] = (group, value)
+            pending.add(fut)
 
         for g in sr.groups:
             submit(g)
