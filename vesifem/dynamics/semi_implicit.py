@@ -213,9 +213,10 @@ class LaggedFactorisation:
     When to refactorise is a rent-or-buy choice: a stale factorisation costs GMRES iterations
     that grow as the geometry moves away from it, a new one costs ``cost(size)`` iterations'
     worth of work (:func:`factorisation_cost`). A factorisation is retired once the GMRES
-    iterations of its solves add up to its price (for iteration counts that grow linearly
-    with its age this is the cycle length of least total cost, and never worse than twice
-    the best choice in hindsight), after a solve that needed more than ``max_iterations``
+    iterations of its solves add up to its price R (for iteration counts that grow linearly
+    with its age this is the cycle length of least total cost; for any counts it costs at
+    most 2 + i_max/R times the best choice in hindsight, i_max the largest single solve:
+    tests/test_refactor_policy.py), after a solve that needed more than ``max_iterations``
     (the GMRES restart length), after ``refactor_every`` uses, or after :meth:`invalidate`
     (the run calls it at every checkpoint, so that a resumed run refactorises at the same step
     as an uninterrupted one and ends bitwise identically).

@@ -14,7 +14,10 @@ processes × 1 task each, with ``threads_per_worker`` numba/BLAS/OpenMP threads 
 in the environment before the workers start), or an existing scheduler (``scheduler=``). A
 case waits for its shape (a Dask dependency); a bisection submits its next value when the
 previous one has finished. Re-running skips finished cases and resumes interrupted ones
-(:mod:`vesifem.sweep.cases`), so the same sweep directory converges to the same table.
+(:mod:`vesifem.sweep.cases`), so the same sweep directory converges to the same table; the
+finished cases are read back by the driver itself before anything is submitted, so the table
+holds them from the start. The directory keeps its sweep (``sweep.json``): another grid or base
+is refused, another ``[cluster]`` (``--workers``) is not.
 """
 
 from __future__ import annotations
