@@ -139,11 +139,12 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
     assert abs(tts["loop", 3] - tts["fem-p1-lumped", 3]) <= bound, tts
 
 
-def _tank_treading(level, ca, wall, flip_angle, end):
+def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0):
     return scene(shape={"kind": "prolate", "level": level, "relax_time": 0.2,
                         "relax_dt": 0.02},
                  model={"wall": wall, "height": 1.1, "ca": ca, "flip_angle": flip_angle,
-                        "volume_constraint": True},
+                        "volume_constraint": True,
+                        "length_equalisation": length_equalisation},
                  time={"integrator": "semi-implicit-2", "adaptive": True, "tol": 1e-3,
                        "dt": 0.05, "dt_max": 0.25, "end": end},
                  output={"every": 0.5, "checkpoint_every": 2.0})

@@ -5,7 +5,16 @@
   (area-weighted vertex normal): X_i <- X_i + β (I - n_i n_iᵀ)(mean_j X_j - X_i). It improves
   triangle quality against the shear of tank-treading while changing the surface only at the
   order of its discretisation error (normal motion is removed to first order and corrected
-  at second order; tests check area, volume and shape measures). Flat meshes only in scenes:
+  at second order; tests check area, volume and shape measures). The umbrella vector is the
+  negative gradient of the edge energy Σ_e ℓ_e²/2 divided by the vertex degree; with
+  ``length_equalisation`` ε > 0 the energy is Σ_e [(1 - ε) ℓ_e²/2 + ε max(ℓ_e - L0, 0)²/2]
+  (:func:`edge_weights`), L0 the side of an equilateral triangle of the mean triangle
+  area: a one-sided spring that pulls edges longer than L0 in harder than the umbrella and
+  leaves the shorter ones to the (1 - ε) umbrella part. The umbrella alone has its own
+  fixed point on a spheroid, with edge-length ratios that grow (measured on the level-3
+  structured prolate 0.85 × 0.85 × 1.9: 3.0 → 4.7 in 400 passes of β = 0.5; ε = 0.9:
+  2.8). Every weight lies in [0, 1], so the stability bound of the umbrella (β ≤ 1/2 in
+  scenes) holds unchanged. Flat meshes only in scenes:
   on 6-node meshes the vertices move at the accuracy of the vertex mesh, which would spoil the
   P2 geometry (measured), so scenes refuse it for fem-p2.
 * :func:`restore_area_volume` restores the total area and/or the enclosed volume exactly (to
@@ -44,16 +53,42 @@ def vertex_normals(P: np.ndarray, triangles: np.ndarray, n_points: int) -> np.nd
     return vn
 
 
+def edge_weights(lengths: np.ndarray, rest_length: float,
+                 length_equalisation: float) -> np.ndarray:
+    """(E,) weights w_e = (1 - ε) + ε max(0, 1 - L0/ℓ_e) in [0, 1]: w_e (X_j - X_i) is the
+    negative gradient at X_i of the edge energy of the module docstring.
+
+    Args:
+        lengths: (E,) edge lengths ℓ_e > 0.
+        rest_length: L0, the length above which the one-sided spring pulls.
+        length_equalisation: ε in [0, 1); 0 gives the umbrella (every weight 1).
+    """
+    eps = float(length_equalisation)
+    if eps == 0.0:
+        return np.ones_like(lengths)
+    return (1.0 - eps) + eps * np.clip(1.0 - rest_length / lengths, 0.0, 1.0)
+
+
+def equilateral_length(points: np.ndarray, corners: np.ndarray) -> float:
+    """The side of an equilateral triangle of the mean area of the flat ``corners`` (T, 3)."""
+    p = points[corners]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return float(np.sqrt(4.0 * area.mean() / np.sqrt(3.0)))
+
+
 def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
-                         surface: np.ndarray | None = None) -> np.ndarray:
+                         surface: np.ndarray | None = None,
+                         length_equalisation: float = 0.0) -> np.ndarray:
     """One tangential smoothing pass (see the module docstring).
 
-    Each vertex moves by β t_i, t_i the tangential part of its umbrella vector
-    u_i = mean_j X_j - X_i, plus the second-order normal correction (u_i·n_i)(β|t_i|/ℓ_i)² n_i
-    that keeps it on a surface of mean curvature H ≈ -2 u_i·n_i/ℓ_i² (ℓ_i² the mean squared
-    length of its edges): a move of length s along a surface drops by H s²/2. Edge nodes of
-    6-node triangles follow the midpoint of their edge, keep their normal offset from it (the
-    curvature of the element) and lose the fraction β of their tangential offset.
+    Each vertex moves by β t_i, t_i the tangential part of its weighted umbrella vector
+    u_i = Σ_j w_ij (X_j - X_i) / deg_i (:func:`edge_weights`; all 1 without length
+    equalisation), plus the second-order normal correction (a_i·n_i)(β|t_i|/ℓ_i)² n_i that
+    keeps it on a surface of mean curvature H ≈ -2 a_i·n_i/ℓ_i² (a_i the unweighted umbrella
+    vector, ℓ_i² the mean squared length of its edges): a move of length s along a surface
+    drops by H s²/2. Edge nodes of 6-node triangles follow the midpoint of their edge, keep
+    their normal offset from it (the curvature of the element) and lose the fraction β of
+    their tangential offset.
 
     Args:
         mesh: topology (the operator's mesh; for Loop the control mesh).
@@ -61,32 +96,38 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
         beta: relaxation fraction in (0, 1].
         surface: (N, 3) surface positions used for the normals (Loop: the limit points);
             defaults to X.
+        length_equalisation: ε in [0, 1), the weight of the one-sided spring (0: umbrella).
     """
     if not 0.0 < beta <= 1.0:
         raise ValueError(f"smoothing fraction must lie in (0, 1], got {beta}")
+    if not 0.0 <= length_equalisation < 1.0:
+        raise ValueError(f"length equalisation must lie in [0, 1), got {length_equalisation}")
     X = np.asarray(X, dtype=np.float64)
     S = X if surface is None else np.asarray(surface, dtype=np.float64)
     corners = np.asarray(mesh.corners)
     e = np.asarray(mesh.topology.edges)
     n = mesh.n_points
-    nsum = np.zeros((n, 3))
+    d = X[e[:, 1]] - X[e[:, 0]]
+    el2 = (d**2).sum(axis=1)
+    w = edge_weights(np.sqrt(el2), equilateral_length(X, corners) if length_equalisation
+                     else 1.0, length_equalisation)
+    a = np.zeros((n, 3))  # Σ_j (X_j - X_i): the umbrella, for the curvature
+    u = np.zeros((n, 3))  # Σ_j w_ij (X_j - X_i): the move
     cnt = np.zeros(n)
     len2 = np.zeros(n)
-    el2 = ((X[e[:, 0]] - X[e[:, 1]]) ** 2).sum(axis=1)
-    np.add.at(nsum, e[:, 0], X[e[:, 1]])
-    np.add.at(nsum, e[:, 1], X[e[:, 0]])
-    np.add.at(cnt, e[:, 0], 1.0)
-    np.add.at(cnt, e[:, 1], 1.0)
-    np.add.at(len2, e[:, 0], el2)
-    np.add.at(len2, e[:, 1], el2)
+    for k, sign in ((0, 1.0), (1, -1.0)):
+        np.add.at(a, e[:, k], sign * d)
+        np.add.at(u, e[:, k], (sign * w)[:, None] * d)
+        np.add.at(cnt, e[:, k], 1.0)
+        np.add.at(len2, e[:, k], el2)
     verts = cnt > 0
-    u = np.zeros_like(X)
-    u[verts] = nsum[verts] / cnt[verts, None] - X[verts]
+    a[verts] /= cnt[verts, None]
+    u[verts] /= cnt[verts, None]
     nv = vertex_normals(S, corners, n)  # the corners' normals (edge nodes handled below)
-    un = np.einsum("ij,ij->i", u, nv)
-    t = u - un[:, None] * nv
+    an = np.einsum("ij,ij->i", a, nv)
+    t = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
     ell2 = np.where(verts, len2 / np.maximum(cnt, 1), 1.0)
-    drop = un * (beta * beta) * (t**2).sum(axis=1) / ell2
+    drop = an * (beta * beta) * (t**2).sum(axis=1) / ell2
     Y = X + beta * t + drop[:, None] * nv
     if mesh.order == 2:
         m, i, j = edge_node_parents(mesh.triangles)

@@ -323,7 +323,8 @@ class _Run:
                           conserved_measure(self.op))
         corrections = Corrections(m.regularize * self.plan.time_scale,
                                   h.area0 if m.area_correction else None,
-                                  h.volume0 if m.volume_correction else None)
+                                  h.volume0 if m.volume_correction else None,
+                                  m.length_equalisation)
         self.stepper = Stepper(self.model, scene.time.integrator, corrections, monitor,
                                self.plan.time_scale, scene.time.trap_tol,
                                scene.time.trap_maxiter)

@@ -35,6 +35,8 @@ class Corrections:
     Attributes:
         smoothing: tangential smoothing rate per simulation time: a step of dt moves the
             fraction β = smoothing × dt of the umbrella vector (0: off).
+        length_equalisation: ε of :func:`~vesifem.dynamics.regularize.tangential_smoothing`
+            (0: the umbrella alone).
         area0: the total area to restore (None: off).
         volume0: the volume to restore (None: off); both those of the operator
             (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`), by
@@ -44,6 +46,7 @@ class Corrections:
     smoothing: float = 0.0
     area0: float | None = None
     volume0: float | None = None
+    length_equalisation: float = 0.0
 
     @property
     def active(self) -> bool:
@@ -78,7 +81,8 @@ class Stepper:
         c = self.corrections
         op = self.op
         if c.smoothing > 0:
-            X = tangential_smoothing(op.mesh, X, c.smoothing * dt, surface=op.surface_points(X))
+            X = tangential_smoothing(op.mesh, X, c.smoothing * dt, surface=op.surface_points(X),
+                                     length_equalisation=c.length_equalisation)
         if c.area0 is not None or c.volume0 is not None:
             X = restore_area_volume(X, op.conserved_measures, c.area0, c.volume0)
         return X
