@@ -73,9 +73,9 @@ def test_one_slow_solve_or_a_far_step_size_refactorises():
     pre.record(41)
     assert pre.preconditioner(_System(), 0.1)[1]
     pre.record(5)
-    assert not pre.preconditioner(_System(), 0.14)[1]  # within dt_ratio 1.5
+    assert not pre.preconditioner(_System(), 0.25)[1]  # within dt_ratio 3
     pre.record(5)
-    assert pre.preconditioner(_System(), 0.2)[1]  # a second one for the other step size
+    assert pre.preconditioner(_System(), 0.35)[1]  # a second one for the other step size
     pre.record(5)
     assert not pre.preconditioner(_System(), 0.1)[1]  # both kept (keep = 2)
     pre.invalidate()

@@ -154,20 +154,22 @@ def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0):
 @pytest.mark.parametrize("ca", [0.7, 2.0, 10.0])
 def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     """Mesh quality over γ̇t = 40 of tank-treading (v = 0.635 prolate, 642 nodes,
-    fem-p1-lumped, regularize = 2, flip_angle = 20): the issue's smallest-angle bound, >= 15°
-    at every row (Ca = 2, free space: met; 21-25° at the rows printed every 3 γ̇t), area and
-    volume kept. Without flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10
-    (measured).
+    fem-p1-lumped, regularize = 2, length_equalisation = 0.7, flip_angle = 20): the issue's
+    smallest-angle bound, >= 15° at every row, area and volume kept. Without flips the same
+    set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
 
-    Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5; flips
-    fix angles, not edge lengths: the ratio was 3.6-5.8 at the rows printed every 3 γ̇t and
-    8.04 at its maximum (Ca = 2, free space). Ca = 0.7 near the wall passed the same bounds
-    (2026-12-15, 28 min beside a sweep); the other four cases not run yet. Bound: 10."""
-    res = run(_tank_treading(3, ca, wall, 20.0, 40.0), out=tmp_path, progress=False)
+    Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5. With
+    the umbrella alone (length_equalisation = 0) the largest ratio was 8.04 (Ca = 2, free
+    space, reached by γ̇t 13); the bound is that reference: the length-equalising smoothing
+    must stay below it. Measured with 0.7 (2026-12-17, beside other runs): Ca = 2 free
+    space 17.5° / 5.68, Ca = 0.7 wall 17.5° / 5.76 (smallest angle / largest ratio); the
+    other four cases not run yet."""
+    res = run(_tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7), out=tmp_path,
+              progress=False)
     d = res.diagnostics
     assert res.summary["status"] == "completed"
     assert d["min_angle_deg"].min() >= 15.0, d["min_angle_deg"].min()
-    assert d["edge_ratio"].max() <= 10.0, d["edge_ratio"].max()  # target 5: issue 12
+    assert d["edge_ratio"].max() < 8.04, d["edge_ratio"].max()  # target 5: issue 12
     assert np.abs(d["reduced_volume"] - d["reduced_volume"][0]).max() < 1e-3
 
 

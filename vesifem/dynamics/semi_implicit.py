@@ -206,9 +206,14 @@ class LaggedFactorisation:
     (``factorise``: :func:`dense_lu` or :func:`near_field_lu`).
 
     One factorisation serves every step size within a factor ``dt_ratio`` of its own (GMRES
-    absorbs the difference in a few iterations), so that the two step sizes of
-    ``semi-implicit-2`` (dt and dt/2) and the slowly varying steps of adaptive stepping reuse
-    at most ``keep`` factorisations instead of factorising at every change.
+    absorbs the difference in a few iterations: the step size enters as the weight of the
+    identity next to the stiff G B), so that adaptive steps, which change dt at almost every
+    step and collapse and regrow it around rejections and flips, reuse at most ``keep``
+    factorisations instead of factorising at every change; the iterations that a stale step
+    size costs are charged to the rent-or-buy count below. Measured on the demo scene (642
+    nodes, adaptive SBDF2 to γ̇t 12, 388 solves): window 1.5: 48 factorisations and 3501
+    iterations; window 3: 32 and 3732, 19 % less in the units of the policy
+    (10075 → 8115 iterations' worth), t_tr the same to 9 digits.
 
     When to refactorise is a rent-or-buy choice: a stale factorisation costs GMRES iterations
     that grow as the geometry moves away from it, a new one costs ``cost(size)`` iterations'
@@ -231,7 +236,7 @@ class LaggedFactorisation:
     """
 
     def __init__(self, refactor_every: int = 100, max_iterations: int = 40,
-                 dt_ratio: float = 1.5, keep: int = 2,
+                 dt_ratio: float = 3.0, keep: int = 2,
                  factorise: Callable[[SaddleSystem], Callable] = dense_lu,
                  cost: Callable[[int], float] = factorisation_cost):
         self.factorise = factorise
