@@ -206,8 +206,8 @@ class LaggedFactorisation:
     (``factorise``: :func:`dense_lu` or :func:`near_field_lu`).
 
     One factorisation serves every step size within a factor ``dt_ratio`` of its own (GMRES
-    absorbs the difference in a few iterations: the step size enters as the weight of the
-    identity next to the stiff G B), so that adaptive steps, which change dt at almost every
+    absorbs the difference in a few iterations: the step size only scales the stiff term
+    w dt κ G B against the identity), so that adaptive steps, which change dt at almost every
     step and collapse and regrow it around rejections and flips, reuse at most ``keep``
     factorisations instead of factorising at every change; the iterations that a stale step
     size costs are charged to the rent-or-buy count below. Measured on the demo scene (642
