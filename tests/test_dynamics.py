@@ -212,6 +212,29 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert np.array_equal(d1["beta"], d2["beta"])
 
 
+def test_checkpoints_keep_the_lagged_factorisation_and_resume_bitwise(tmp_path):
+    """A checkpoint at every step no longer throws the lagged LU away (it stores the geometry
+    each factorisation was built at; a resumed run rebuilds it): 12 steps with 12
+    checkpoints make fewer factorisations than checkpoints (before: at least one per
+    checkpoint), and a run resumed from step 5 rebuilds the factorisation and ends bitwise
+    where the uninterrupted run ends."""
+    import shutil
+
+    s = small_scene(time={"end": 0.12}, output={"every": 0.01, "checkpoint_every": 0.01})
+    full = run(s, out=tmp_path / "full", progress=False)
+    assert full.summary["steps"] == 12
+    assert full.summary["solver"]["factorisations"] < 12 // 2, full.summary["solver"]
+    run(s, out=tmp_path / "cut", progress=False, max_steps=5)
+    assert "precond_points" in np.load(tmp_path / "cut" / "checkpoint.npz").files
+    resumed = run(s, out=tmp_path / "cut", resume=True, progress=False)
+    assert np.array_equal(resumed.state.points, full.state.points)
+    d1 = read_diagnostics(tmp_path / "full" / "diagnostics.csv")
+    d2 = read_diagnostics(tmp_path / "cut" / "diagnostics.csv")
+    assert np.array_equal(d1["beta"], d2["beta"])
+    assert np.array_equal(d1["gmres_iterations"], d2["gmres_iterations"])
+    shutil.rmtree(tmp_path / "cut")
+
+
 def test_instability_is_detected_and_the_stable_scheme_is_not_stopped(tmp_path):
     """Explicit Euler at γ̇dt = 0.05, 3.4x its measured h³ step limit at 162 nodes (0.0149,
     demo_stability): the Ca = 0 relaxation is a gradient flow, so a rising energy is the

@@ -135,3 +135,43 @@ def test_saddle_matvec_is_the_dense_system(operator, rng):
     z = rng.normal(size=system.size)
     A = system.dense()
     assert np.abs(system.matvec(z) - A @ z).max() <= 1e-12 * np.abs(A).max() * np.abs(z).sum()
+
+
+def test_a_snapshot_rebuilds_the_same_factorisations_in_the_same_state():
+    """A checkpoint keeps the geometry of each factorisation, not its factors: restore
+    rebuilds every usable one from the system at that geometry and step size, with its age
+    and iteration count, skips retired ones, and the rebuilt policy makes the same choices
+    (here: reuse, then retirement at the same solve) as the original."""
+    made = []
+
+    def factorise(system):
+        made.append(system)
+        return lambda r: r
+
+    def policy():
+        return LaggedFactorisation(factorise=factorise, cost=lambda size: 50.0)
+
+    pre = policy()
+    X1, X2 = np.full((10, 3), 1.0), np.full((10, 3), 2.0)
+    pre.preconditioner(_System(), 0.1, X1)
+    pre.record(30)  # 30 of 50
+    pre.preconditioner(_System(), 1.0, X2)  # outside the window: a second one
+    pre.record(60)  # one solve above max_iterations (40): retired at once
+    snap = pre.snapshot()
+    assert snap is not None and snap["precond_meta"].shape == (2, 5)
+
+    made.clear()
+    built = []
+    restored = policy()
+    restored.restore(snap, lambda points, dt: built.append((points.copy(), dt)) or _System())
+    assert len(built) == 1 and np.array_equal(built[0][0], X1) and built[0][1] == 0.1
+    assert len(made) == 1 and restored.factorisations == 0  # rebuilt, not counted as new
+    for p in (pre, restored):
+        assert not p.preconditioner(_System(), 0.1)[1]  # the kept one is reused
+        p.record(15)  # 45 of 50
+        assert not p.preconditioner(_System(), 0.1)[1]
+        p.record(10)  # 55: retired
+        assert p.preconditioner(_System(), 0.1)[1]
+
+    pre.forget_geometry()  # e.g. edge flips changed the mesh it was built on
+    assert pre.snapshot() is None

@@ -289,22 +289,14 @@ class VesicleModel:
             SolverError: GMRES did not converge, even with a fresh factorisation.
         """
         X = np.asarray(X, dtype=np.float64)
-        t0 = time.perf_counter()
-        state = self.op.evaluate(X)
-        K = self.op.stiffness(X).tocsr()
-        mass = MassSolver(state.mass, method="direct")
-        t1 = time.perf_counter()
-        G = self.single_layer(X)
-        t2 = time.perf_counter()
         kappa = self.op.kappa
-        C, target = self.constraints(X, state)
-        system = SaddleSystem(G, K, mass, C, self.values3, weight * dt * kappa,
-                              self.op.bending_hessian(X))
+        system, state, target, (t0, t1, t2) = self._saddle_system(X, weight * dt)
+        G = system.G
         f_lin = state.force if displacement is None else \
             state.force - kappa * system.bilaplacian(np.asarray(displacement))
         xc = self.collocation_points(X)
         rhs = np.concatenate([self.background(xc).ravel() + G @ f_lin.ravel(), target])
-        r, fresh = self._solve_saddle(system, rhs, weight * dt)
+        r, fresh = self._solve_saddle(system, rhs, weight * dt, X)
         v, lam = system.split(r.x)
         f_gamma = system.tension_force(lam)
         nt = self.op.tension_nodes.size
@@ -317,16 +309,43 @@ class VesicleModel:
                               "factorised": float(fresh)},
                              float(lam[nt]) if lam.size > nt else 0.0)
 
-    def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray,
-                      dt: float) -> tuple[linalg.KrylovResult, bool]:
+    def _saddle_system(self, X: np.ndarray, wdt: float) -> tuple[SaddleSystem, SurfaceState,
+                                                                  np.ndarray, tuple]:
+        """The saddle system of a step of weight × size ``wdt`` at the geometry X (N, 3), the
+        surface state, the constraint targets and the times (start, after the surface
+        operators, after the single layer)."""
+        t0 = time.perf_counter()
+        state = self.op.evaluate(X)
+        K = self.op.stiffness(X).tocsr()
+        mass = MassSolver(state.mass, method="direct")
+        t1 = time.perf_counter()
+        G = self.single_layer(X)
+        t2 = time.perf_counter()
+        C, target = self.constraints(X, state)
+        system = SaddleSystem(G, K, mass, C, self.values3, wdt * self.op.kappa,
+                              self.op.bending_hessian(X))
+        return system, state, target, (t0, t1, t2)
+
+    def preconditioner_snapshot(self) -> dict[str, np.ndarray] | None:
+        """The lagged factorisations as arrays for a checkpoint, or None (then the run
+        invalidates them; :meth:`LaggedFactorisation.snapshot`)."""
+        return self.preconditioner.snapshot()
+
+    def restore_preconditioner(self, snapshot: dict[str, np.ndarray]) -> None:
+        """Rebuild the lagged factorisations of a checkpoint's snapshot at their geometry."""
+        self.preconditioner.restore(
+            snapshot, lambda points, wdt: self._saddle_system(np.asarray(points), wdt)[0])
+
+    def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray, dt: float,
+                      points: np.ndarray | None = None) -> tuple[linalg.KrylovResult, bool]:
         """GMRES on the saddle system; a stale factorisation that fails is rebuilt once."""
         pre = self.preconditioner
-        P, fresh = pre.preconditioner(system, dt)
+        P, fresh = pre.preconditioner(system, dt, points)
         r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P, restart=40,
                          maxiter=10)
         if not r.converged(self.gmres_rtol) and not fresh:
             pre.discard_current()
-            return self._solve_saddle(system, rhs, dt)
+            return self._solve_saddle(system, rhs, dt, points)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the semi-implicit solve did not converge: relative residual "
                               f"{r.residual:.2e} after {r.iterations} GMRES iterations")

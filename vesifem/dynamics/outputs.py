@@ -87,12 +87,15 @@ class History:
 
 
 def save_checkpoint(path: Path, state: VesicleState, history: History,
-                    triangles: np.ndarray | None = None) -> None:
+                    triangles: np.ndarray | None = None,
+                    preconditioner: dict[str, np.ndarray] | None = None) -> None:
     """Write the state and history; ``triangles``: the mesh's connectivity where edge flips
-    changed it (None: the run's initial mesh)."""
+    changed it (None: the run's initial mesh); ``preconditioner``: the lagged factorisations'
+    snapshot (:meth:`~vesifem.dynamics.semi_implicit.LaggedFactorisation.snapshot`), if any."""
     buf = io.BytesIO()
     n = state.points.shape
     extra = {} if triangles is None else {"triangles": np.asarray(triangles, dtype=np.int64)}
+    extra.update(preconditioner or {})
     np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
              past_t=np.array([t for t, _ in state.past], dtype=np.float64),
              past_points=np.array([p for _, p in state.past]).reshape(-1, *n),
@@ -104,6 +107,14 @@ def load_triangles(path: Path) -> np.ndarray | None:
     """The connectivity a checkpoint was written with, if edge flips had changed it."""
     with np.load(path, allow_pickle=False) as ck:
         return np.array(ck["triangles"]) if "triangles" in ck.files else None
+
+
+def load_preconditioner(path: Path) -> dict[str, np.ndarray] | None:
+    """The lagged factorisations' snapshot a checkpoint was written with, if any."""
+    with np.load(path, allow_pickle=False) as ck:
+        if "precond_meta" not in ck.files:
+            return None
+        return {k: np.array(ck[k]) for k in ("precond_meta", "precond_points")}
 
 
 def load_checkpoint(path: Path) -> tuple[VesicleState, History]:

@@ -52,6 +52,7 @@ from vesifem.dynamics.outputs import (
     Writer,
     atomic_write,
     load_checkpoint,
+    load_preconditioner,
     load_triangles,
     provenance,
     read_diagnostics,
@@ -286,6 +287,12 @@ class _Run:
             self.state, self.history = _initial_state(scene, self.mesh, op)
         self.rejected = int(self.history.rejected)
         self.make_stepper()
+        snapshot = load_preconditioner(ckpt) if resume and ckpt is not None else None
+        if snapshot is not None:
+            t0 = time.perf_counter()
+            self.model.restore_preconditioner(snapshot)
+            logger.info("rebuilt %d lagged factorisation(s) in %.1f s",
+                        len(snapshot["precond_meta"]), time.perf_counter() - t0)
         self.summary["provenance"] = provenance(self.model.bem_options)
         op = self.op
         P = op.surface_points(self.state.points)
@@ -353,6 +360,7 @@ class _Run:
             # the saddle LU of the old connectivity has the same unknowns: still a good
             # preconditioner, kept instead of refactorising at every flip
             lagged = self.model.preconditioner
+            lagged.forget_geometry()  # built on the old connectivity: not rebuildable
             c = self.stepper.corrections
             if c.area0 is not None or c.volume0 is not None:
                 self.state = self.state.replace(
@@ -369,7 +377,9 @@ class _Run:
 
     # -- pieces of a step ------------------------------------------------------------------
     def checkpoint(self) -> None:
-        """Save the state; the next semi-implicit step refactorises (as in a resumed run)."""
+        """Save the state and the geometry of the lagged factorisations, which a resumed run
+        rebuilds; where they cannot be rebuilt (kept across edge flips), the next
+        semi-implicit step refactorises instead, as a resumed run does."""
         if self.out is None:
             return
         t0 = time.perf_counter()
@@ -377,9 +387,11 @@ class _Run:
         self.history = replace(self.history,
                                reference_area=ref if ref is not None else np.nan,
                                dt_next=self.plan.dt_next, rejected=self.rejected)
+        snapshot = self.model.preconditioner_snapshot()
         save_checkpoint(self.out / "checkpoint.npz", self.state, self.history,
-                        self.mesh.triangles if self.flips_changed() else None)
-        self.model.invalidate_preconditioner()
+                        self.mesh.triangles if self.flips_changed() else None, snapshot)
+        if snapshot is None:
+            self.model.invalidate_preconditioner()
         self.timing["io"] += time.perf_counter() - t0
 
     def write_pending_frame(self, vf: VelocityField) -> None:

@@ -193,12 +193,17 @@ def factorisation_cost(size: int) -> float:
 
 @dataclass
 class _Factorisation:
-    solve: Callable[[np.ndarray], np.ndarray]
+    solve: Callable[[np.ndarray], np.ndarray] | None  # None: retired, not rebuilt on restore
     dt: float
     n: int
     cost: float
     age: int = 0
     iterations: int = 0
+    points: np.ndarray | None = None  # the geometry its system was built at, if restorable
+
+
+#: the fields of one factorisation in a :meth:`LaggedFactorisation.snapshot`
+_META = ("dt", "n", "cost", "age", "iterations")
 
 
 class LaggedFactorisation:
@@ -222,9 +227,15 @@ class LaggedFactorisation:
     with its age this is the cycle length of least total cost; for any counts it costs at
     most 2 + i_max/R times the best choice in hindsight, i_max the largest single solve:
     tests/test_refactor_policy.py), after a solve that needed more than ``max_iterations``
-    (the GMRES restart length), after ``refactor_every`` uses, or after :meth:`invalidate`
-    (the run calls it at every checkpoint, so that a resumed run refactorises at the same step
-    as an uninterrupted one and ends bitwise identically).
+    (the GMRES restart length), after ``refactor_every`` uses, or after :meth:`invalidate`.
+
+    A checkpoint keeps the factorisations as the geometry each was built at
+    (:meth:`snapshot`, a few N × 3 arrays instead of the (4N)² factors); a resumed run
+    rebuilds them from it (:meth:`restore`) and makes the same choices, with the same
+    factors, as an uninterrupted one, so it ends bitwise identically. A factorisation whose
+    geometry is not the current mesh's (kept across edge flips: :meth:`forget_geometry`)
+    cannot be rebuilt; then :meth:`snapshot` returns None and the run invalidates instead
+    (refactorising at the checkpoint, as a resumed run does).
 
     Args:
         refactor_every: uses of one factorisation before it is rebuilt.
@@ -261,10 +272,11 @@ class LaggedFactorisation:
                 return e
         return None
 
-    def preconditioner(self, system: SaddleSystem, dt: float) -> tuple[sla.LinearOperator,
-                                                                       bool]:
+    def preconditioner(self, system: SaddleSystem, dt: float,
+                       points: np.ndarray | None = None) -> tuple[sla.LinearOperator, bool]:
         """The preconditioner for ``system`` at step size ``dt`` and whether it was factorised
-        just now."""
+        just now. ``points`` (N, 3): the geometry ``system`` was built at, kept with a new
+        factorisation so that :meth:`restore` can rebuild it (None: not restorable)."""
         entry = self._find(dt, system.n)
         fresh = entry is None
         if entry is None:
@@ -272,12 +284,51 @@ class LaggedFactorisation:
                              if not (e.n == system.n and max(dt / e.dt, e.dt / dt)
                                      <= self.dt_ratio * (1 + 1e-12))]
             entry = _Factorisation(self.factorise(system), dt, system.n,
-                                   float(self.cost(system.size)))
+                                   float(self.cost(system.size)),
+                                   points=None if points is None else np.array(points))
             self._entries = (self._entries + [entry])[-self.keep:]
             self.factorisations += 1
         self._current = entry
+        assert entry.solve is not None  # _find returns usable factorisations only
         P = sla.LinearOperator((system.size,) * 2, dtype=np.float64, matvec=entry.solve)
         return P, fresh
+
+    def forget_geometry(self) -> None:
+        """The kept factorisations stay usable but can no longer be rebuilt (the mesh they
+        were built on changed)."""
+        for e in self._entries:
+            e.points = None
+
+    def snapshot(self) -> dict[str, np.ndarray] | None:
+        """The kept factorisations as arrays (``precond_meta`` (k, 5): dt, n, cost, age,
+        iterations; ``precond_points`` (k, N, 3)), or None if one of them cannot be rebuilt.
+        Retired ones are kept as metadata (their place in the list decides which others a new
+        factorisation pushes out)."""
+        live = [e for e in self._entries if e.age < self.refactor_every]
+        if any(e.points is None for e in live):
+            return None
+        shape = live[0].points.shape if live else (0, 3)  # type: ignore[union-attr]
+        points = np.zeros((len(self._entries), *shape))
+        for k, e in enumerate(self._entries):
+            if e.age < self.refactor_every:
+                points[k] = e.points
+        meta = np.array([[float(getattr(e, f)) for f in _META] for e in self._entries])
+        return {"precond_meta": meta.reshape(-1, len(_META)), "precond_points": points}
+
+    def restore(self, snapshot: dict[str, np.ndarray],
+                build: Callable[[np.ndarray, float], SaddleSystem]) -> None:
+        """The factorisations of a :meth:`snapshot`, rebuilt: ``build(points, dt)`` is the
+        saddle system at that geometry and step size (the same one the factorisation was made
+        of). Rebuilt ones do not count in :attr:`factorisations` (made by this object)."""
+        entries = []
+        for row, points in zip(snapshot["precond_meta"], snapshot["precond_points"]):
+            dt, n, cost, age, iterations = row
+            live = age < self.refactor_every
+            solve = self.factorise(build(points, float(dt))) if live else None
+            entries.append(_Factorisation(solve, float(dt), int(n), float(cost), int(age),
+                                          int(iterations), np.array(points) if live else None))
+        self._entries = entries
+        self._current = None
 
     def discard_current(self) -> None:
         """Drop the factorisation just used (it failed: the next call rebuilds it)."""
