@@ -191,6 +191,15 @@ def test_run_writes_outputs(tmp_path):
     assert res.state.step == 10
 
 
+def _assert_same_run(full, resumed, full_dir, resumed_dir, columns) -> None:
+    """The resumed run ends bitwise where the uninterrupted one does, with equal rows."""
+    assert np.array_equal(resumed.state.points, full.state.points)
+    d1 = read_diagnostics(full_dir / "diagnostics.csv")
+    d2 = read_diagnostics(resumed_dir / "diagnostics.csv")
+    for c in columns:
+        assert np.array_equal(d1[c], d2[c]), c
+
+
 def test_resume_reproduces_uninterrupted_run(tmp_path):
     """A run killed at step 6 whose last checkpoint is from step 4 (checkpoints every 4
     steps) resumes from step 4, drops the diagnostics rows written after it, and ends exactly
@@ -205,11 +214,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert int(np.load(tmp_path / "cut" / "checkpoint.npz")["step"]) == 4
     assert len(read_diagnostics(tmp_path / "cut" / "diagnostics.csv")["t"]) == 3
     resumed = run(s, out=tmp_path / "cut", resume=True, progress=False)
-    assert np.array_equal(resumed.state.points, full.state.points)
-    d1 = read_diagnostics(tmp_path / "full" / "diagnostics.csv")
-    d2 = read_diagnostics(tmp_path / "cut" / "diagnostics.csv")
-    assert np.array_equal(d1["step"], d2["step"])
-    assert np.array_equal(d1["beta"], d2["beta"])
+    _assert_same_run(full, resumed, tmp_path / "full", tmp_path / "cut", ("step", "beta"))
 
 
 def test_checkpoints_keep_the_lagged_factorisation_and_resume_bitwise(tmp_path):
@@ -218,8 +223,6 @@ def test_checkpoints_keep_the_lagged_factorisation_and_resume_bitwise(tmp_path):
     checkpoints make fewer factorisations than checkpoints (before: at least one per
     checkpoint), and a run resumed from step 5 rebuilds the factorisation and ends bitwise
     where the uninterrupted run ends."""
-    import shutil
-
     s = small_scene(time={"end": 0.12}, output={"every": 0.01, "checkpoint_every": 0.01})
     full = run(s, out=tmp_path / "full", progress=False)
     assert full.summary["steps"] == 12
@@ -227,12 +230,8 @@ def test_checkpoints_keep_the_lagged_factorisation_and_resume_bitwise(tmp_path):
     run(s, out=tmp_path / "cut", progress=False, max_steps=5)
     assert "precond_points" in np.load(tmp_path / "cut" / "checkpoint.npz").files
     resumed = run(s, out=tmp_path / "cut", resume=True, progress=False)
-    assert np.array_equal(resumed.state.points, full.state.points)
-    d1 = read_diagnostics(tmp_path / "full" / "diagnostics.csv")
-    d2 = read_diagnostics(tmp_path / "cut" / "diagnostics.csv")
-    assert np.array_equal(d1["beta"], d2["beta"])
-    assert np.array_equal(d1["gmres_iterations"], d2["gmres_iterations"])
-    shutil.rmtree(tmp_path / "cut")
+    _assert_same_run(full, resumed, tmp_path / "full", tmp_path / "cut",
+                     ("step", "beta", "gmres_iterations"))
 
 
 def test_instability_is_detected_and_the_stable_scheme_is_not_stopped(tmp_path):
