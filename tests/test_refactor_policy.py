@@ -104,9 +104,10 @@ def test_any_growth_costs_at_most_the_ski_rental_bound(jump):
 
 
 def test_the_price_grows_with_the_system_as_measured():
-    # the docstring's measurements: 0.80 s / 0.0057 s at size 2569, 24.8 s / 0.113 s at 10249
-    assert factorisation_cost(2569) == pytest.approx(0.80 / 0.0057, rel=0.1)
-    assert factorisation_cost(10249) == pytest.approx(24.8 / 0.113, rel=0.1)
+    # the docstring's measurements (factorisation / iteration seconds at three sizes)
+    assert factorisation_cost(649) == pytest.approx(0.0161 / 0.000358, rel=0.1)
+    assert factorisation_cost(2569) == pytest.approx(0.441 / 0.00485, rel=0.1)
+    assert factorisation_cost(10249) == pytest.approx(13.4 / 0.0615, rel=0.1)
 
 
 @pytest.mark.parametrize("operator", ["fem-p1-lumped", "loop"])

@@ -132,11 +132,44 @@ def test_memory_estimate_counts_the_dense_matrices():
     explicit = memory_estimate(n, n, 0)
     semi = memory_estimate(n, n, 1)
     assert explicit - 500 * 2**20 == 72 * n * n  # the (3N)² float64 single layer
-    assert semi - explicit == 112 * n * n + 16 * (4 * n) ** 2  # + the saddle matrix and its LU
-    assert memory_estimate(n, n, 2) - semi == 8 * (4 * n) ** 2
+    # + the single-precision saddle matrix, its transient products and one LU per factorisation
+    assert memory_estimate(n, n, 2) - semi == 4 * (4 * n) ** 2
     # without a stored matrix: the sparse correction and sparse LU, linear in N
     sparse = memory_estimate(4 * n, 4 * n, 2, dense_matrix=False, dense_lu=False)
     assert sparse - 500 * 2**20 == 4 * n * (35_000 + 2 * 60_000)
+
+
+def test_the_dense_lu_stays_within_its_memory_estimate():
+    """tracemalloc (numpy reports its buffers) around one factorisation at 162 nodes: the
+    peak stays below the estimate's share for one LU, and what is kept is the
+    single-precision factor, 4 (3N + n_c)² bytes."""
+    import tracemalloc
+
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import memory_estimate, spheroid_mesh
+    from vesifem.dynamics.semi_implicit import SaddleSystem, dense_lu
+    from vesifem.operators import MassSolver, make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    X = np.asarray(mesh.points).copy()
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
+    state = op.evaluate(X)
+    system = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
+                          MassSolver(state.mass, method="direct"),
+                          model.constraints(X, state)[0], model.values3, 0.05)
+    n, nt = system.n, system.D.shape[0]
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        solve = dense_lu(system)
+        kept, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak - before <= memory_estimate(n, nt, 1) - memory_estimate(n, nt, 0)
+    assert kept - before == pytest.approx(4 * system.size**2, rel=0.02)
+    assert callable(solve)
 
 
 def test_vesicle_through_the_wall_is_refused(tmp_path):

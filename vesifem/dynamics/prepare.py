@@ -47,11 +47,11 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes); the FMM and
     matrix-free backends keep only the sparse near-field correction (about 160 pairs of
     (3 × 3 × 3) blocks per node: 35 kB per node). With the dense LU preconditioner
-    (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, the (3N)²
-    bending block and the strided copies of G (~112 N² bytes) and the dense saddle matrix of
-    size (3N + n_t)², and keep ``lu_factorisations`` LU factorisations of it (8 (3N + n_t)²
-    bytes each: one for semi-implicit at a fixed step, two for semi-implicit-2 or adaptive
-    steps); the sparse near-field LU instead is counted at 60 kB per node and factorisation
+    (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, Gᵀ and
+    two products of it with the sparse bending factors (3 × 72 N² bytes) and the
+    single-precision saddle matrix of size (3N + n_t)², and keep ``lu_factorisations``
+    single-precision LU factorisations of it (4 (3N + n_t)² bytes each: one for
+    semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps); the sparse near-field LU instead is counted at 60 kB per node and factorisation
     (measured fill of SuperLU at 2562 nodes, with a factor 2 margin). 0.5 GB is added for
     everything else (operators, DOLFINx, numba).
     """
@@ -59,7 +59,7 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     total = (72 * n * n if dense_matrix else 35_000 * n) + 500 * 2**20
     if lu_factorisations > 0:
         if dense_lu:
-            total += 112 * n * n + 8 * (1 + lu_factorisations) * (3 * n + nt) ** 2
+            total += 216 * n * n + 4 * (1 + lu_factorisations) * (3 * n + nt) ** 2
         else:
             total += 60_000 * n * lu_factorisations
     return total

@@ -15,7 +15,8 @@ target. :class:`SaddleSystem` is that system at one geometry (a matvec and, for 
 preconditioner, its dense matrix); :class:`LaggedFactorisation` keeps a factorisation of the
 system at an earlier step, made by one of two factorisers:
 
-* :func:`dense_lu` - the LU of the dense (3N + n_t)² system (O(N³): for small meshes);
+* :func:`dense_lu` - the single-precision LU of the dense (3N + n_t)² system (O(N³):
+  for small meshes);
 * :func:`near_field_lu` - the sparse LU of the same system with G replaced by its sparse local
   part G_n (``SingleLayerOperator.near_matrix``), written with auxiliary unknowns so that it
   stays sparse, s = dt κ B v + M⁻¹Dᵀγ and w = M⁻¹K v:
@@ -99,28 +100,47 @@ class SaddleSystem:
     def operator(self) -> sla.LinearOperator:
         return sla.LinearOperator((self.size, self.size), matvec=self.matvec, dtype=np.float64)
 
-    def dense(self) -> np.ndarray:
-        """The system matrix (3N + n_t)², assembled densely (O(N³): a few seconds at 642
-        nodes, ≈ 20 s at 2562); needs a single-layer backend that stores its matrix."""
+    def dense(self, dtype: type = np.float64) -> np.ndarray:
+        """The system matrix (3N + n_t)², assembled densely; needs a single-layer backend that
+        stores its matrix.
+
+        The bending block G (B ⊗ I3) is formed from Gᵀ by the sparse factors of
+        B = M⁻¹H or M⁻¹K M⁻¹K (K, H and M are symmetric, so Bᵀ = K M⁻¹K M⁻¹ or H M⁻¹):
+        O(N² nnz) work, not the O(N³) of a dense B.
+
+        Args:
+            dtype: of the returned matrix (np.float32 for a single-precision preconditioner).
+        """
         G = self.G.dense()
         if G is None:
             raise ValueError("the dense saddle matrix needs a stored single-layer matrix")
         n, nt = self.n, self.D.shape[0]
-        if self.H is not None:
-            Bs = self.mass.solve(self.H.toarray())  # M⁻¹H, dense (N, N)
-        else:
-            Y = self.mass.solve(self.K.toarray())  # M⁻¹K, dense (N, N)
-            Bs = Y @ Y
-        A = np.empty((3 * n, 3 * n))
-        for comp in range(3):  # column 3b + l of G (Bs ⊗ I3) is Σ_a G[:, 3a + l] Bs[a, b]
-            # (a contiguous copy: numpy hands strided operands to a slow non-BLAS loop)
-            A[:, comp::3] = self.dt_kappa * (np.ascontiguousarray(G[:, comp::3]) @ Bs)
-        A += self.L3.toarray()
+        n3 = 3 * n
+        factors = [self.H] if self.H is not None else [self.K, self.K]
+        # column-major, as LAPACK factorises it in place: the transposed blocks are row-major
+        A = np.zeros((self.size, self.size), dtype=dtype, order="F")
+        Gt = np.ascontiguousarray(G.T)
         DT = self.D.T.tocsr()
-        MinvDT = np.empty((3 * n, nt))
+        MinvDT = np.empty((n3, nt))
         for k in range(3):
             MinvDT[k::3] = self.mass.solve(DT[k::3].toarray())
-        return np.block([[A, G @ MinvDT], [self.D.toarray(), np.zeros((nt, nt))]])
+        # G M⁻¹Dᵀ = ((M⁻¹Dᵀ)ᵀ Gᵀ)ᵀ, a sparse product where M⁻¹Dᵀ is sparse (a lumped mass)
+        A.T[n3:, :n3] = sp.csr_matrix(MinvDT.T) @ Gt
+        # Y[a, l, i] = G[i, 3a + l] is Gᵀ viewed as (N, 9N): the sparse factors of Bᵀ act on
+        # its rows, and Bᵀ Y viewed as (3N, 3N) is the transposed bending block,
+        # (Bᵀ Y)[3b + l, i] = (G (B ⊗ I3))[i, 3b + l]
+        Y = Gt.reshape(n, 9 * n)
+        del Gt
+        for factor in factors:  # Bᵀ Y = ... K M⁻¹ (K M⁻¹ Y)
+            Y = factor @ self.mass.solve(Y)
+        Y *= self.dt_kappa
+        A.T[:n3, :n3] = Y.reshape(n3, n3)
+        del Y
+        L = self.L3.tocoo()
+        A[L.row, L.col] += L.data
+        Dc = self.D.tocoo()
+        A[n3 + Dc.row, Dc.col] = Dc.data
+        return A
 
     def near_field(self) -> sp.csc_matrix:
         """The sparse extended system of :func:`near_field_lu`: (9N + n_c)², unknowns
@@ -147,12 +167,22 @@ class SaddleSystem:
 
 
 def dense_lu(system: SaddleSystem):
-    """Factoriser: the dense LU of the saddle system; returns its solve r -> z (the sparse
-    near-field LU where the single-layer backend stores no matrix)."""
+    """Factoriser: the single-precision dense LU of the saddle system; returns its solve
+    r -> z (the sparse near-field LU where the single-layer backend stores no matrix).
+
+    A preconditioner needs no more: it is lagged, so it already differs from the current
+    system by far more than the 1e-7 relative rounding of float32 (on the 642-node oblate
+    at dt = 0.025 its solve departs from the double-precision one by 1e-4), and GMRES in
+    double precision takes the residual to its tolerance. The single-precision LU takes half
+    the memory, half the factorisation time and half the time per solve (a solve reads the
+    whole factor: memory-bound).
+    """
     if system.G.dense() is None:
         return near_field_lu(system)
-    lu = dense_la.lu_factor(system.dense(), check_finite=True)
-    return lambda r: dense_la.lu_solve(lu, r)
+    lu, piv = dense_la.lu_factor(system.dense(np.float32), overwrite_a=True,
+                                 check_finite=True)
+    return lambda r: dense_la.lu_solve((lu, piv), np.asarray(r, dtype=np.float32),
+                                       check_finite=False).astype(np.float64)
 
 
 def near_field_lu(system: SaddleSystem):
@@ -177,18 +207,21 @@ def near_field_lu(system: SaddleSystem):
 def factorisation_cost(size: int) -> float:
     """Price of one factorisation of a (size)² saddle system in GMRES iterations.
 
-    An empirical model, 10 size^{1/3}: measured on one core of the reference machine (the
-    sweep's set-up, wall shear at h0 = 1.1, oblate v = 0.635, fem-p1-lumped, dense LU), a
-    factorisation costs 0.80 s against 0.0057 s per iteration at 642 nodes (size 2569: 140
-    iterations) and 24.8 s against 0.113 s at 2562 nodes (size 10249: 220). The dense LU is
-    compute-bound and an iteration memory-bound, so the ratio grows more slowly than the
-    size. A deterministic count, not a timing, so that a resumed run makes the same choices
-    as an uninterrupted one.
+    An empirical model, 1.1 size^0.57, the least-squares power law through three
+    measurements on one core of the reference machine (the sweep's set-up, wall shear at
+    h0 = 1.1, oblate v = 0.635, fem-p1-lumped, the single-precision :func:`dense_lu`; an
+    iteration timed as one preconditioner solve and one matvec, medians): a factorisation
+    costs 0.0161 s against 0.000358 s per iteration at 162 nodes (size 649: 45 iterations),
+    0.441 s against 0.00485 s at 642 nodes (size 2569: 91) and 13.4 s against 0.0615 s at
+    2562 nodes (size 10249: 217). The LU is compute-bound and an iteration memory-bound and
+    partly fixed overhead, so the ratio grows more slowly than the size. A deterministic
+    count, not a timing, so that a resumed run makes the same choices as an uninterrupted
+    one.
 
     Args:
         size: unknowns of the saddle system (3N + n_c).
     """
-    return 10.0 * float(size) ** (1.0 / 3.0)
+    return 1.1 * float(size) ** 0.57
 
 
 @dataclass
