@@ -412,6 +412,38 @@ def test_analyze_pools_several_sweeps_group_by_group(quick_sweep, tmp_path):
     assert main(["analyze", str(out), str(other)]) == 2  # several need --out
 
 
+def test_a_grid_over_ca_run_in_two_parts_is_fitted_as_one(tmp_path):
+    """A [grid] axis over model.ca names each case's group after its Ca (``ca=0.52``): the
+    fit pools those values, and ``--pool`` pools two directories of the same sweep run in
+    parts, so the split table gives the fit of the whole one (synthetic t_tr, Ca_c = 0.5);
+    without ``--pool`` each part is fitted on its own."""
+    from vesifem.cli.main import main
+    from vesifem.io.tables import read_csv, write_csv
+    from vesifem.sweep.analysis import fit_group
+
+    assert fit_group("ca=0.52") == ""
+    assert fit_group("reduced_volume=0.63_ca=0.52_wall=true") == "reduced_volume=0.63_wall=true"
+    assert fit_group("reduced_volume=0.63_wall=true") == "reduced_volume=0.63_wall=true"
+    assert fit_group("mesh-2562:ca=0.52") == "mesh-2562:"
+    ca, t = _synthetic(0, 0.0)
+    rows = [dict(case=f"ca={c:g}", group=f"ca={c:g}", reduced_volume=0.635, wall="true",
+                 ca=c, status="completed", t_tr=tt, beta=0.3, nodes=642, tol=1e-3,
+                 horizon=40.0)
+            for c, tt in zip(ca, t, strict=True)]
+    for name, part in (("whole", rows), ("part1", rows[::2]), ("part2", rows[1::2])):
+        (tmp_path / name).mkdir()
+        write_csv(tmp_path / name / "results.csv", part)
+    assert main(["analyze", str(tmp_path / "whole"), "--out", str(tmp_path / "w")]) == 0
+    assert main(["analyze", str(tmp_path / "part1"), str(tmp_path / "part2"), "--pool",
+                 "--out", str(tmp_path / "p")]) == 0
+    (whole,) = read_csv(tmp_path / "w" / "ca_c.csv")
+    (pooled,) = read_csv(tmp_path / "p" / "ca_c.csv")
+    assert abs(float(whole["ca_c"]) - 0.5) < 1e-3 and pooled["ca_c"] == whole["ca_c"]
+    assert main(["analyze", str(tmp_path / "part1"), str(tmp_path / "part2"),
+                 "--out", str(tmp_path / "s")]) == 0
+    assert len(read_csv(tmp_path / "s" / "ca_c.csv")) == 2
+
+
 def test_bisection_rounds_do_not_depend_on_the_order_results_arrive(tmp_path):
     """A restarted sweep gets its finished cases back in any order: the rounds of a parallel
     bisection must be the same whatever the order (a round starts when the last one ends)."""

@@ -159,7 +159,8 @@ def _analyze(args) -> int:
     from vesifem.sweep.analysis import AnalysisError, analyze
 
     try:
-        written = analyze([Path(d) for d in args.dir], Path(args.out) if args.out else None)
+        written = analyze([Path(d) for d in args.dir], Path(args.out) if args.out else None,
+                          pool=args.pool)
     except AnalysisError as exc:
         print(f"vesifem: cannot analyze {' '.join(args.dir)}: {exc}", file=sys.stderr)
         return 2
@@ -204,6 +205,8 @@ def main(argv=None) -> int:
                     "grid point fitted on its own")
     an.add_argument("--out", help="where to write (default DIR/analysis; required for "
                     "several)")
+    an.add_argument("--pool", action="store_true", help="fit the same grid point of several "
+                    "directories together (one sweep run in parts)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")

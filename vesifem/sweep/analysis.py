@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -161,16 +162,18 @@ def load_results(sweep_dir: Path) -> tuple[list[dict], list[dict], dict]:
     return rows, brackets, spec
 
 
-def load_sweeps(sweep_dirs) -> tuple[list[dict], list[dict]]:
+def load_sweeps(sweep_dirs, pool: bool = False) -> tuple[list[dict], list[dict]]:
     """(results rows, bracket rows) of one or several sweep directories, pooled.
 
     Every results row gains ``sweep_dir`` (its directory, for the case files). With several
     directories each ``group`` is prefixed by its directory's name (``paper-m5:v=0.635``), so
     that the same grid point of two sweeps (another mesh, tolerance or horizon) is fitted on
-    its own.
+    its own; with ``pool`` it is not, so that one sweep run in parts (e.g. the Ca values of
+    a grid split over sessions with ``--set``) is fitted as one.
 
     Args:
         sweep_dirs: a directory, or a sequence of them.
+        pool: fit the same grid point of different directories together.
 
     Raises:
         AnalysisError: a directory is not a sweep directory, or two have the same name.
@@ -183,16 +186,29 @@ def load_sweeps(sweep_dirs) -> tuple[list[dict], list[dict]]:
     rows, brackets = [], []
     for d, name in zip(dirs, names, strict=True):
         rs, bs, _ = load_results(d)
-        prefix = f"{name}:" if len(dirs) > 1 else ""
+        prefix = f"{name}:" if len(dirs) > 1 and not pool else ""
         rows += [dict(r, sweep_dir=str(d), group=prefix + r.get("group", "")) for r in rs]
         brackets += [dict(b, group=prefix + b.get("group", "")) for b in bs]
     return rows, brackets
 
 
+#: the fitted variable: a grid axis over it (``"model.ca" = [...]``) names every case's group
+#: ``..._ca=0.6_...`` (:func:`vesifem.sweep.spec.case_id`); the fits pool those values
+FIT_FIELD = "ca"
+
+
+def fit_group(label: str) -> str:
+    """The grid point of a group label without its Ca component (``reduced_volume=0.63_ca=0.5``
+    -> ``reduced_volume=0.63``; ``ca=0.5`` -> ``""``; ``dir:ca=0.5`` -> ``dir:``): the cases
+    whose t_tr one fit uses."""
+    prefix, sep, point = label.rpartition(":")  # a directory's prefix (load_sweeps) stays
+    return prefix + sep + re.sub(rf"(^|_){FIT_FIELD}=[^_]*", "", point).strip("_")
+
+
 def _key(row: dict) -> tuple[float, bool, str]:
     """(v, wall, the sweep's group: its grid point) of a results row."""
     return (round(_num(row.get("reduced_volume")), 6), row.get("wall", "true") == "true",
-            row.get("group", ""))
+            fit_group(row.get("group", "")))
 
 
 def _label(key: tuple, keys) -> str:
@@ -224,7 +240,7 @@ def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict],
                                    "95% profile interval)"))
             fits.append(dict(v=key[0], wall=key[1], group=key[2], **asdict(f)))
         for b in brackets:
-            if b.get("group") == key[2]:
+            if fit_group(b.get("group", "")) == key[2]:
                 out.append(dict(common, ca_c=math.nan, ca_c_low=_num(b["low"]),
                                 ca_c_high=_num(b["high"]),
                                 method=f"bisection ({b['status']}; no transition by the "
@@ -482,7 +498,7 @@ def comparison_markdown(table: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
+def analyze(sweep_dirs, out: Path | None = None, pool: bool = False) -> list[Path]:
     """Write ca_c.csv, fits.csv, comparison.md and the figures of one sweep directory or of
     several pooled (:func:`load_sweeps`).
 
@@ -490,6 +506,7 @@ def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
         sweep_dirs: a sweep directory, or a sequence of them.
         out: where to write; default ``DIR/analysis`` for one directory (required for
             several).
+        pool: fit the same grid point of several directories together.
 
     Raises:
         AnalysisError: nothing to analyze, or several directories and no ``out``.
@@ -498,7 +515,7 @@ def analyze(sweep_dirs, out: Path | None = None) -> list[Path]:
         [Path(d) for d in sweep_dirs]
     if len(dirs) > 1 and out is None:
         raise AnalysisError("several sweep directories need --out")
-    rows, brackets = load_sweeps(dirs)
+    rows, brackets = load_sweeps(dirs, pool)
     if "ca" not in (rows[0] if rows else {}):
         raise AnalysisError("the sweep varies no Ca (model.ca): nothing to fit")
     out = out or dirs[0] / "analysis"
