@@ -51,8 +51,9 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     two products of it with the sparse bending factors (3 × 72 N² bytes) and the
     single-precision saddle matrix of size (3N + n_t)², and keep ``lu_factorisations``
     single-precision LU factorisations of it (4 (3N + n_t)² bytes each: one for
-    semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps); the sparse near-field LU instead is counted at 60 kB per node and factorisation
-    (measured fill of SuperLU at 2562 nodes, with a factor 2 margin). 0.5 GB is added for
+    semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps); the sparse
+    near-field LU instead is counted at 60 kB per node and factorisation (measured fill of
+    SuperLU at 2562 nodes, with a factor 2 margin). 0.5 GB is added for
     everything else (operators, DOLFINx, numba).
     """
     n, nt = int(n_nodes), int(n_tension)
