@@ -118,7 +118,7 @@ class SaddleSystem:
         n3 = 3 * n
         factors = [self.H] if self.H is not None else [self.K, self.K]
         # column-major, as LAPACK factorises it in place: the transposed blocks are row-major
-        A = np.zeros((self.size, self.size), dtype=dtype, order="F")
+        A: np.ndarray = np.zeros((self.size, self.size), dtype=dtype, order="F")
         Gt = np.ascontiguousarray(G.T)
         DT = self.D.T.tocsr()
         MinvDT = np.empty((n3, nt))
