@@ -176,3 +176,36 @@ def test_a_snapshot_rebuilds_the_same_factorisations_in_the_same_state():
 
     pre.forget_geometry()  # e.g. edge flips changed the mesh it was built on
     assert pre.snapshot() is None
+
+
+def test_the_sparse_lu_solves_the_near_field_system_as_lapack_does():
+    """:func:`vesifem.linalg.sparse_lu` (MUMPS where PETSc has it) on the near-field saddle
+    system of 162 nodes: the same solution as a dense LAPACK solve to rounding (residual
+    1e-10), the same bits from two factorisations (a resumed run rebuilds it), and a singular
+    matrix refused with a RuntimeError."""
+    import scipy.sparse as sp
+
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.dynamics.semi_implicit import SaddleSystem
+    from vesifem.linalg import sparse_lu
+    from vesifem.operators import MassSolver, make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    X = np.asarray(mesh.points).copy()
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
+    state = op.evaluate(X)
+    A = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
+                     MassSolver(state.mass, method="direct"), model.constraints(X, state)[0],
+                     model.values3, 0.05).near_field()
+    b = np.random.default_rng(3).normal(size=A.shape[0])
+    x = sparse_lu(A)(b)
+    ref = np.linalg.solve(A.toarray(), b)
+    assert np.linalg.norm(A @ x - b) <= 1e-10 * np.linalg.norm(b)
+    assert np.linalg.norm(x - ref) <= 1e-8 * np.linalg.norm(ref)
+    assert np.array_equal(sparse_lu(A)(b), x)
+    singular = sp.csr_matrix(np.array([[1.0, 2.0], [2.0, 4.0]]))
+    with pytest.raises(RuntimeError):
+        sparse_lu(singular)(np.ones(2))

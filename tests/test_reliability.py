@@ -136,7 +136,7 @@ def test_memory_estimate_counts_the_dense_matrices():
     assert memory_estimate(n, n, 2) - semi == 4 * (4 * n) ** 2
     # without a stored matrix: the sparse correction and sparse LU, linear in N
     sparse = memory_estimate(4 * n, 4 * n, 2, dense_matrix=False, dense_lu=False)
-    assert sparse - 500 * 2**20 == 4 * n * (35_000 + 2 * 60_000)
+    assert sparse - 500 * 2**20 == 4 * n * (35_000 + 2 * 150_000)
 
 
 def test_the_dense_lu_stays_within_its_memory_estimate():

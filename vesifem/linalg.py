@@ -1,4 +1,5 @@
-"""Krylov solves behind one interface: the scipy keyword shim and the iteration counter.
+"""Krylov solves behind one interface (the scipy keyword shim and the iteration counter), and
+the sparse direct solver.
 
 scipy renamed the relative tolerance of its Krylov solvers ``tol`` -> ``rtol`` (1.12) and
 dropped ``tol`` (1.14); Debian 12 ships 1.10, Debian 13 1.15. Every Krylov call in vesifem
@@ -13,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 
@@ -87,3 +89,68 @@ def cg(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None,
     """Conjugate gradients (scipy) for a symmetric positive definite A; arguments as
     :func:`gmres`."""
     return _solve(sla.cg, A, b, rtol, x0=x0, M=M, maxiter=maxiter)
+
+
+def mumps_available() -> bool:
+    """Whether petsc4py (installed with DOLFINx) is importable and its PETSc has MUMPS."""
+    try:
+        from petsc4py import PETSc
+    except ImportError:
+        return False
+    return bool(PETSc.Sys.hasExternalPackage("mumps"))
+
+
+def sparse_lu(A: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
+    """Factorise a sparse square matrix; returns its solve b (n,) -> x (n,).
+
+    MUMPS (sequential, through petsc4py) where PETSc has it, else scipy's SuperLU with the
+    COLAMD ordering. MUMPS orders the matrix for fill far better than COLAMD does on the
+    surface-mesh systems of the near-field preconditioner (:mod:`vesifem.dynamics.semi_implicit`):
+    on the 642-node system (size 6421) its factors hold 4.0e6 entries against SuperLU's 8.5e6
+    and it factorises in 1.4 s against 11.4 s; at 2562 nodes (size 25621) 2.3e7 entries in
+    ≈ 10 s, where SuperLU took 122 s (one core; the second pair measured on a shared machine).
+
+    Args:
+        A: (n, n) sparse matrix.
+
+    Raises:
+        RuntimeError: the matrix is singular (either solver's message).
+    """
+    A = sp.csr_matrix(A, dtype=np.float64)
+    A.sort_indices()
+    if not mumps_available():
+        lu = sla.splu(A.tocsc(), permc_spec="COLAMD")
+        return lu.solve
+    from petsc4py import PETSc
+
+    n = A.shape[0]
+    it = PETSc.IntType
+    mat = PETSc.Mat().createAIJ(size=A.shape, comm=PETSc.COMM_SELF,
+                                csr=(A.indptr.astype(it), A.indices.astype(it), A.data))
+    ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+    ksp.setOperators(mat)
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("lu")
+    pc.setFactorSolverType("mumps")
+    try:
+        ksp.setUp()
+    except PETSc.Error as exc:
+        raise RuntimeError(f"the MUMPS factorisation failed (PETSc error {exc.ierr})") from None
+    status = pc.getFactorMatrix().getMumpsInfog(1)  # < 0: an error, -10: singular
+    if status < 0:
+        raise RuntimeError(f"the MUMPS factorisation failed (INFOG(1) = {status}"
+                           f"{': the matrix is singular' if status == -10 else ''})")
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        x = np.empty(n)
+        bv = PETSc.Vec().createWithArray(np.ascontiguousarray(b, dtype=np.float64),
+                                         comm=PETSc.COMM_SELF)
+        xv = PETSc.Vec().createWithArray(x, comm=PETSc.COMM_SELF)
+        ksp.solve(bv, xv)
+        bv.destroy()
+        xv.destroy()
+        return x
+
+    solve.keep = (mat, ksp)  # type: ignore[attr-defined]  # the factors live as long as solve
+    return solve

@@ -52,8 +52,9 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     single-precision saddle matrix of size (3N + n_t)², and keep ``lu_factorisations``
     single-precision LU factorisations of it (4 (3N + n_t)² bytes each: one for
     semi-implicit at a fixed step, two for semi-implicit-2 or adaptive steps); the sparse
-    near-field LU instead is counted at 60 kB per node and factorisation (measured fill of
-    SuperLU at 2562 nodes, with a factor 2 margin). 0.5 GB is added for
+    near-field LU instead is counted at 150 kB per node and factorisation (MUMPS: 4.0e6
+    factor entries at 642 nodes, 2.3e7 at 2562, 8 bytes each: 50 and 71 kB per node, growing
+    like log N, plus MUMPS's integer and work arrays). 0.5 GB is added for
     everything else (operators, DOLFINx, numba).
     """
     n, nt = int(n_nodes), int(n_tension)
@@ -62,7 +63,7 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
         if dense_lu:
             total += 216 * n * n + 4 * (1 + lu_factorisations) * (3 * n + nt) ** 2
         else:
-            total += 60_000 * n * lu_factorisations
+            total += 150_000 * n * lu_factorisations
     return total
 
 

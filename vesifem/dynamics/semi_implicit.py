@@ -41,6 +41,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from vesifem.bem.backends import SingleLayerOperator
+from vesifem.linalg import sparse_lu
 from vesifem.operators import MassSolver
 
 
@@ -186,19 +187,20 @@ def dense_lu(system: SaddleSystem):
 
 
 def near_field_lu(system: SaddleSystem):
-    """Factoriser: the sparse LU (SuperLU) of the near-field system (module docstring);
+    """Factoriser: the sparse LU (:func:`vesifem.linalg.sparse_lu`: MUMPS, else SuperLU) of
+    the near-field system (module docstring);
     returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side
     (r_1, 0, 0, r_2)."""
     n3, nc = 3 * system.n, system.D.shape[0]
     A = system.near_field()
     m = A.shape[0] - nc  # the (v, s[, w]) unknowns
-    lu = sla.splu(A, permc_spec="COLAMD")
+    lu = sparse_lu(A)
 
     def solve(r: np.ndarray) -> np.ndarray:
         rhs = np.zeros(m + nc)
         rhs[:n3] = r[:n3]
         rhs[m:] = r[n3:]
-        z = lu.solve(rhs)
+        z = lu(rhs)
         return np.concatenate([z[:n3], z[m:]])
 
     return solve
