@@ -138,8 +138,10 @@ class SaddleSystem:
         A.T[:n3, :n3] = Y.reshape(n3, n3)
         del Y
         L = self.L3.tocoo()
+        L.sum_duplicates()  # (fancy-indexed += adds each index once)
         A[L.row, L.col] += L.data
         Dc = self.D.tocoo()
+        Dc.sum_duplicates()
         A[n3 + Dc.row, Dc.col] = Dc.data
         return A
 
