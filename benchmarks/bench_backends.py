@@ -17,7 +17,10 @@ numpy matmul's Gflop/s measured in the same process.
 
 Writes benchmarks/output/bench_backends_apply.csv and bench_backends_steps.csv.
 
-Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]``.
+Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
+[--step-levels 3 4 5] [--near-field-levels 4] [--tables apply steps throughput]``
+(``--near-field-levels``: step cases also run with the sparse near-field LU preconditioner
+where the default is the dense LU).
 """
 
 from __future__ import annotations
@@ -83,16 +86,17 @@ def apply_case(level: int, backend: str) -> dict:
     return row
 
 
-def step_case(level: int, steps: int) -> dict:
+def step_case(level: int, steps: int, near_field: bool = False) -> dict:
     from vesifem.bem import BemOptions
-    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.model import DENSE_LU_MAX, VesicleModel
     from vesifem.operators import make_operator
 
     t_start = time.perf_counter()
     mesh, P = _shape(level)
     op = make_operator("fem-p1-lumped", mesh)
     model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
-                         volume_constraint=True, bem_options=BemOptions(backend="auto"))
+                         volume_constraint=True, bem_options=BemOptions(backend="auto"),
+                         dense_lu_max=0 if near_field else DENSE_LU_MAX)
     X = P.copy()
     its, bem, tension = [], [], []
     dt = 0.025
@@ -105,8 +109,10 @@ def step_case(level: int, steps: int) -> dict:
     total = time.perf_counter() - t_start
     from vesifem.bem.backends import resolve_backend
 
+    dense_lu = P.shape[0] <= model.dense_lu_max  # (every backend below it stores G)
     return dict(nodes=P.shape[0], backend=resolve_backend(P.shape[0], model.bem_options),
-                steps=steps, s_per_step=total / steps, bem_s=float(np.median(bem)),
+                preconditioner="dense LU" if dense_lu else "near-field LU", steps=steps,
+                s_per_step=total / steps, bem_s=float(np.median(bem)),
                 solve_s=float(np.median(tension)), gmres_median=float(np.median(its)),
                 gmres_max=int(max(its)), factorisations=model.preconditioner.factorisations,
                 peak_rss_gb=_peak_rss_gb())
@@ -149,13 +155,13 @@ def _sub(args: list[str]) -> dict | None:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def main(levels, steps, step_levels):
+def main(levels, steps, step_levels, tables, near_field_levels):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
     OUT.mkdir(parents=True, exist_ok=True)
     apply_rows = []
-    for level in levels:
+    for level in levels if "apply" in tables else []:
         n = 10 * 4**level + 2
         backends = ["dense", "corrected"] if n <= 10242 else ["corrected"]
         if fmm_available():
@@ -169,12 +175,15 @@ def main(levels, steps, step_levels):
                 print(json.dumps(row))
                 write_csv(OUT / "bench_backends_apply.csv", apply_rows)
     step_rows = []
-    for level in step_levels:
-        row = _sub(["--step", str(level), str(steps)])
+    runs = [(lv, "auto") for lv in step_levels] + [(lv, "near") for lv in near_field_levels]
+    for level, pre in runs if "steps" in tables else []:
+        row = _sub(["--step", str(level), str(steps), pre])
         if row:
             step_rows.append(row)
             print(json.dumps(row))
             write_csv(OUT / "bench_backends_steps.csv", step_rows)
+    if "throughput" not in tables:
+        return
     tp = throughput()
     print(json.dumps(tp))
     write_csv(OUT / "bench_backends_throughput.csv", [tp])
@@ -184,11 +193,15 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--apply":
         print(json.dumps(apply_case(int(sys.argv[2]), sys.argv[3])))
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
-        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]))))
+        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "near")))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
         ap.add_argument("--step-levels", type=int, nargs="+", default=[3, 4, 5])
         ap.add_argument("--steps", type=int, default=20)
+        ap.add_argument("--near-field-levels", type=int, nargs="*", default=[4],
+                        help="step levels also run with the near-field LU at every size")
+        ap.add_argument("--tables", nargs="+", default=["apply", "steps", "throughput"],
+                        choices=["apply", "steps", "throughput"])
         a = ap.parse_args()
-        main(a.levels, a.steps, a.step_levels)
+        main(a.levels, a.steps, a.step_levels, a.tables, a.near_field_levels)
