@@ -18,9 +18,9 @@ numpy matmul's Gflop/s measured in the same process.
 Writes benchmarks/output/bench_backends_apply.csv and bench_backends_steps.csv.
 
 Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
-[--step-levels 3 4 5] [--near-field-levels 4] [--tables apply steps throughput]``
-(``--near-field-levels``: step cases also run with the sparse near-field LU preconditioner
-where the default is the dense LU).
+[--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]``
+(``--compare-levels``: step cases also run with each preconditioner forced, the dense LU
+and the sparse near-field LU, to place ``DENSE_LU_MAX``).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def apply_case(level: int, backend: str) -> dict:
     return row
 
 
-def step_case(level: int, steps: int, near_field: bool = False) -> dict:
+def step_case(level: int, steps: int, preconditioner: str = "auto") -> dict:
     from vesifem.bem import BemOptions
     from vesifem.dynamics.model import DENSE_LU_MAX, VesicleModel
     from vesifem.operators import make_operator
@@ -96,7 +96,8 @@ def step_case(level: int, steps: int, near_field: bool = False) -> dict:
     op = make_operator("fem-p1-lumped", mesh)
     model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
                          volume_constraint=True, bem_options=BemOptions(backend="auto"),
-                         dense_lu_max=0 if near_field else DENSE_LU_MAX)
+                         dense_lu_max={"auto": DENSE_LU_MAX, "near": 0,
+                                       "dense": 10**9}[preconditioner])
     X = P.copy()
     its, bem, tension = [], [], []
     dt = 0.025
@@ -109,7 +110,7 @@ def step_case(level: int, steps: int, near_field: bool = False) -> dict:
     total = time.perf_counter() - t_start
     from vesifem.bem.backends import resolve_backend
 
-    dense_lu = P.shape[0] <= model.dense_lu_max  # (every backend below it stores G)
+    dense_lu = P.shape[0] <= model.dense_lu_max  # (where the backend stores G)
     return dict(nodes=P.shape[0], backend=resolve_backend(P.shape[0], model.bem_options),
                 preconditioner="dense LU" if dense_lu else "near-field LU", steps=steps,
                 s_per_step=total / steps, bem_s=float(np.median(bem)),
@@ -155,7 +156,7 @@ def _sub(args: list[str]) -> dict | None:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def main(levels, steps, step_levels, tables, near_field_levels):
+def main(levels, steps, step_levels, tables, compare_levels):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
@@ -175,7 +176,8 @@ def main(levels, steps, step_levels, tables, near_field_levels):
                 print(json.dumps(row))
                 write_csv(OUT / "bench_backends_apply.csv", apply_rows)
     step_rows = []
-    runs = [(lv, "auto") for lv in step_levels] + [(lv, "near") for lv in near_field_levels]
+    runs = [(lv, "auto") for lv in step_levels] + \
+        [(lv, pre) for lv in compare_levels for pre in ("dense", "near")]
     for level, pre in runs if "steps" in tables else []:
         row = _sub(["--step", str(level), str(steps), pre])
         if row:
@@ -193,15 +195,16 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--apply":
         print(json.dumps(apply_case(int(sys.argv[2]), sys.argv[3])))
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
-        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "near")))
+        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
         ap.add_argument("--step-levels", type=int, nargs="+", default=[3, 4, 5])
         ap.add_argument("--steps", type=int, default=20)
-        ap.add_argument("--near-field-levels", type=int, nargs="*", default=[4],
-                        help="step levels also run with the near-field LU at every size")
+        ap.add_argument("--compare-levels", type=int, nargs="*", default=[3, 4],
+                        help="step levels also run with each preconditioner forced (the "
+                        "dense LU, the near-field LU)")
         ap.add_argument("--tables", nargs="+", default=["apply", "steps", "throughput"],
                         choices=["apply", "steps", "throughput"])
         a = ap.parse_args()
-        main(a.levels, a.steps, a.step_levels, a.tables, a.near_field_levels)
+        main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels)

@@ -111,7 +111,8 @@ def _iterations(level, explicit=False):
     P[:, 1] += 1.1 - P[:, 1].mean()
     op = make_operator("fem-p1-lumped", mesh)
     model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
-                         bem_options=BemOptions(backend="corrected"), dense_lu_max=0)
+                         bem_options=BemOptions(backend="corrected"), dense_lu_max=0,
+                         tension_near_field_min=0)
     if explicit:
         return model.solve(P).gmres_iterations
     return model.solve_semi_implicit(P, 0.05).gmres_iterations

@@ -47,8 +47,17 @@ from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
 logger = logging.getLogger(__name__)
 
 
-#: the dense-LU preconditioner up to this many nodes, the sparse near-field LU beyond
-DENSE_LU_MAX = 3000
+#: the semi-implicit saddle system: the dense-LU preconditioner up to this many nodes, the
+#: sparse near-field LU (MUMPS) beyond. Measured (benchmarks/bench_backends.py, one thread,
+#: 10-20 steps of the paper's set-up, both variants in the same conditions): at 642 nodes
+#: the dense LU is 1.4x faster per step (0.52-0.59 s against 0.72-0.83 s), at 2562 the
+#: near-field LU 1.2-1.3x (6.6-7.1 s against 8.7 s) with 1.14 GB peak RSS against 2.94 GB;
+#: the boundary lies between, at their geometric mean
+DENSE_LU_MAX = 1300
+
+#: the explicit schemes' tension solve: unpreconditioned up to this many nodes, preconditioned
+#: by the near-field LU (built at every solve) beyond
+TENSION_NEAR_FIELD_MIN = 3000
 
 
 class SolverError(RuntimeError):
@@ -104,14 +113,16 @@ class VesicleModel:
             (:mod:`vesifem.bem.backends`).
         dense_lu_max: the semi-implicit saddle system is preconditioned by the lagged dense
             LU up to this many nodes (where the backend stores its matrix), by the sparse
-            near-field LU beyond (:mod:`vesifem.dynamics.semi_implicit`); the explicit
-            schemes' tension solve gets the near-field preconditioner beyond it too.
+            near-field LU beyond (:mod:`vesifem.dynamics.semi_implicit`).
+        tension_near_field_min: the explicit schemes' tension solve gets the near-field
+            preconditioner beyond this many nodes.
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
                  viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
-                 volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX):
+                 volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX,
+                 tension_near_field_min: int = TENSION_NEAR_FIELD_MIN):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
@@ -129,6 +140,7 @@ class VesicleModel:
         self.volume_constraint = bool(volume_constraint)
         self.reference_volume: float | None = None
         self.dense_lu_max = int(dense_lu_max)
+        self.tension_near_field_min = int(tension_near_field_min)
         self.preconditioner = LaggedFactorisation(
             factorise=dense_lu if self.bem.n_dofs <= self.dense_lu_max else near_field_lu)
 
@@ -221,7 +233,8 @@ class VesicleModel:
         x0 = np.zeros(nc)
         if gamma0 is not None and np.size(gamma0) == nt:
             x0[:nt] = gamma0
-        P = self._tension_preconditioner(G, D, mass) if n > self.dense_lu_max else None
+        P = self._tension_preconditioner(G, D, mass) if n > self.tension_near_field_min \
+            else None
         r = linalg.gmres(Top, b, self.gmres_rtol, x0=x0, M=P, restart=60,
                          maxiter=self.gmres_maxiter)
         if not r.converged(self.gmres_rtol):
