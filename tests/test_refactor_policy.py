@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import oblate_saddle_system
 
 from vesifem.dynamics.semi_implicit import LaggedFactorisation, factorisation_cost
 
@@ -115,23 +116,7 @@ def test_saddle_matvec_is_the_dense_system(operator, rng):
     """The matrix-free product that GMRES uses (one single-layer product per iteration) is
     the dense saddle matrix that the LU factorises: mixed K M⁻¹K form (finite elements) and
     the operator's own Hessian (Loop), wall, volume constraint, 162 nodes."""
-    from vesifem.dynamics.model import VesicleModel
-    from vesifem.dynamics.prepare import spheroid_mesh
-    from vesifem.dynamics.semi_implicit import SaddleSystem
-    from vesifem.operators import MassSolver, make_operator
-
-    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
-    op = make_operator(operator, mesh)
-    X = np.asarray(mesh.points).copy()
-    if operator == "loop":
-        X = op.fit_control_points(X)
-    X[:, 1] += 1.1 - X[:, 1].mean()
-    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
-    state = op.evaluate(X)
-    C, _ = model.constraints(X, state)
-    system = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
-                          MassSolver(state.mass, method="direct"), C, model.values3, 0.05,
-                          op.bending_hessian(X))
+    system = oblate_saddle_system(operator, own_hessian=operator == "loop")
     assert (system.H is None) == (operator != "loop")
     z = rng.normal(size=system.size)
     A = system.dense()
@@ -185,21 +170,9 @@ def test_the_sparse_lu_solves_the_near_field_system_as_lapack_does():
     matrix refused with a RuntimeError."""
     import scipy.sparse as sp
 
-    from vesifem.dynamics.model import VesicleModel
-    from vesifem.dynamics.prepare import spheroid_mesh
-    from vesifem.dynamics.semi_implicit import SaddleSystem
     from vesifem.linalg import sparse_lu
-    from vesifem.operators import MassSolver, make_operator
 
-    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
-    X = np.asarray(mesh.points).copy()
-    X[:, 1] += 1.1 - X[:, 1].mean()
-    op = make_operator("fem-p1-lumped", mesh)
-    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
-    state = op.evaluate(X)
-    A = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
-                     MassSolver(state.mass, method="direct"), model.constraints(X, state)[0],
-                     model.values3, 0.05).near_field()
+    A = oblate_saddle_system().near_field()
     b = np.random.default_rng(3).normal(size=A.shape[0])
     x = sparse_lu(A)(b)
     ref = np.linalg.solve(A.toarray(), b)

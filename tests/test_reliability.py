@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import oblate_saddle_system
 
 from vesifem.dynamics.outputs import load_checkpoint, read_diagnostics
 from vesifem.dynamics.scene import Scene, SceneError
@@ -145,20 +146,10 @@ def test_the_dense_lu_stays_within_its_memory_estimate():
     single-precision factor, 4 (3N + n_c)² bytes."""
     import tracemalloc
 
-    from vesifem.dynamics.model import VesicleModel
-    from vesifem.dynamics.prepare import memory_estimate, spheroid_mesh
-    from vesifem.dynamics.semi_implicit import SaddleSystem, dense_lu
-    from vesifem.operators import MassSolver, make_operator
+    from vesifem.dynamics.prepare import memory_estimate
+    from vesifem.dynamics.semi_implicit import dense_lu
 
-    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
-    X = np.asarray(mesh.points).copy()
-    X[:, 1] += 1.1 - X[:, 1].mean()
-    op = make_operator("fem-p1-lumped", mesh)
-    model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
-    state = op.evaluate(X)
-    system = SaddleSystem(model.single_layer(X), op.stiffness(X).tocsr(),
-                          MassSolver(state.mass, method="direct"),
-                          model.constraints(X, state)[0], model.values3, 0.05)
+    system = oblate_saddle_system()
     n, nt = system.n, system.D.shape[0]
     tracemalloc.start()
     try:
