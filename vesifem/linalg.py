@@ -152,5 +152,4 @@ def sparse_lu(A: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
         xv.destroy()
         return x
 
-    solve.keep = (mat, ksp)  # type: ignore[attr-defined]  # the factors live as long as solve
-    return solve
+    return solve  # (its closure keeps the KSP, and with it the matrix and the factors)
