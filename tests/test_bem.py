@@ -6,7 +6,7 @@ import pytest
 from conftest import fit_order
 
 from vesifem.bem import WallContactError, single_layer
-from vesifem.bem.green import blake, evaluate, oseen
+from vesifem.bem.green import BLAKE, OSEEN, blake, evaluate, green_block, oseen
 from vesifem.fem import FemSurface
 from vesifem.geometry import icosphere, to_order2
 
@@ -110,6 +110,22 @@ def test_rigid_rotation():
             err.append(np.abs(u - np.cross(Om, x)).max() / np.linalg.norm(Om))
         assert fit_order(h, err) > p_min
         assert err[-1] < finest
+
+
+@pytest.mark.parametrize("kind, green", [(OSEEN, oseen), (BLAKE, blake)])
+def test_block_kernel_equals_the_scalar_green_function(kind, green, rng):
+    # the vectorised far-field kernel computes the same tensors (fastmath reassociates: the
+    # bound is a few ulps of the largest entry) on a sub-range of the sources
+    n = 300
+    P = np.empty((4, n))
+    P[:3] = rng.normal(size=(3, n))
+    P[1] = np.abs(P[1]) + 0.05
+    P[3] = rng.random(n)
+    x = np.array([0.3, 0.7, -0.2])
+    g = np.full((9, 200), np.nan)
+    green_block(kind, x, P, 50, 250, g)
+    ref = np.array([P[3, k] * evaluate(green, x, P[:3, k]).ravel() for k in range(50, 250)]).T
+    assert np.abs(g - ref).max() <= 1e-13 * np.abs(ref).max()
 
 
 def test_matrix_and_apply_agree(rng):

@@ -23,10 +23,16 @@ R = x - y*:
 with the sign + for force components parallel to the wall (j ≠ W) and - for the normal one
 (j = W). G vanishes for x on the wall (tested), is symmetric under G_ij(x, y) = G_ji(y, x)
 (reciprocity, tested) and tends to the Oseen tensor as h -> ∞.
+
+``green_block(kind, x, P, k0, k1, g)`` evaluates the same tensors, times a weight, at many
+sources at once (structure of arrays), for the far-field rule of the quadrature loop: its
+inner loops compile to AVX2 instructions (4 doubles per instruction; 195 M Blake evaluations/s
+on one core of the project machine against 57 M for the scalar function in the same loop).
 """
 
 from __future__ import annotations
 
+import llvmlite.binding as llvm
 import numba as nb
 import numpy as np
 
@@ -34,6 +40,13 @@ from vesifem.conventions import WALL_AXIS
 
 if WALL_AXIS != 1:  # the kernels below are written out for the wall normal along y
     raise ImportError("vesifem.bem.green assumes WALL_AXIS == 1")
+
+# The block kernels read 4 arrays and write 9. LLVM's loop vectoriser proves them disjoint by
+# runtime pointer checks and gives up when that needs more than its default of 8 checks: the
+# loops then stay scalar (checked with inspect_asm: no vsqrtpd/vdivpd). The threshold is read
+# when a function is compiled (numba caches the machine code, so a cached kernel keeps it).
+# LLVM accepts an option once per process; this module is imported once.
+llvm.set_option("vesifem", "-runtime-memory-check-threshold=256")
 
 
 @nb.njit(cache=True, inline="always")
@@ -140,6 +153,84 @@ def green_eval(kind, x, y, out):
         blake(x, y, out)
     else:
         oseen(x, y, out)
+
+
+@nb.njit(cache=True, fastmath=True, boundscheck=False, error_model="numpy")
+def _blake_block(x0, x1, x2, px, py, pz, w, g0, g1, g2, g3, g4, g5, g6, g7, g8):
+    """g_c[j] = w_j G_c(x, p_j) for Blake's tensor, c = 3 i + k (the terms of
+    :func:`blake`, with R = (r0, x1 + h, r2), h = p_j1 and 2h² - 2h R1 = -2h x1)."""
+    for j in range(w.size):
+        h = py[j]
+        wj = w[j]
+        r0, r1, r2 = x0 - px[j], x1 - h, x2 - pz[j]
+        ir = 1.0 / np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        ir3 = ir * ir * ir
+        R1 = x1 + h
+        iR = 1.0 / np.sqrt(r0 * r0 + R1 * R1 + r2 * r2)
+        iR3 = iR * iR * iR
+        iR5 = 3.0 * iR3 * iR * iR
+        c = -2.0 * h * x1
+        d = 2.0 * h * iR3
+        s01 = r0 * r1 * ir3 - r0 * R1 * iR3
+        s02 = r0 * r2 * (ir3 - iR3)
+        s12 = r1 * r2 * ir3 - R1 * r2 * iR3
+        q01 = -c * r0 * R1 * iR5
+        q02 = -c * r0 * r2 * iR5
+        q12 = -c * R1 * r2 * iR5
+        g0[j] = wj * (ir + r0 * r0 * ir3 - iR - r0 * r0 * iR3 + c * (iR3 - r0 * r0 * iR5))
+        g4[j] = wj * (ir + r1 * r1 * ir3 - iR - R1 * R1 * iR3 - c * (iR3 - R1 * R1 * iR5))
+        g8[j] = wj * (ir + r2 * r2 * ir3 - iR - r2 * r2 * iR3 + c * (iR3 - r2 * r2 * iR5))
+        g1[j] = wj * (s01 - q01 + d * r0)
+        g3[j] = wj * (s01 + q01 + d * r0)
+        g2[j] = wj * (s02 + q02)
+        g6[j] = wj * (s02 + q02)
+        g5[j] = wj * (s12 + q12 + d * r2)
+        g7[j] = wj * (s12 - q12 + d * r2)
+
+
+@nb.njit(cache=True, fastmath=True, boundscheck=False, error_model="numpy")
+def _oseen_block(x0, x1, x2, px, py, pz, w, g0, g1, g2, g3, g4, g5, g6, g7, g8):
+    """g_c[j] = w_j G_c(x, p_j) for the Oseen tensor."""
+    for j in range(w.size):
+        wj = w[j]
+        r0, r1, r2 = x0 - px[j], x1 - py[j], x2 - pz[j]
+        ir = 1.0 / np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        ir3 = wj * ir * ir * ir
+        ir = wj * ir
+        g0[j] = ir + r0 * r0 * ir3
+        g4[j] = ir + r1 * r1 * ir3
+        g8[j] = ir + r2 * r2 * ir3
+        a = r0 * r1 * ir3
+        g1[j] = a
+        g3[j] = a
+        a = r0 * r2 * ir3
+        g2[j] = a
+        g6[j] = a
+        a = r1 * r2 * ir3
+        g5[j] = a
+        g7[j] = a
+
+
+@nb.njit(cache=True, boundscheck=False)
+def green_block(kind, x, P, k0, k1, g):
+    """Weighted kernel values at the sources k0 <= k < k1, structure of arrays.
+
+    Args:
+        kind: OSEEN or BLAKE.
+        x: (3,) the target.
+        P: (4, K) sources: rows 0-2 the points p_k, row 3 the weights w_k.
+        k0, k1: the range of sources.
+        g: (9, >= k1 - k0) output: g[3 i + j, k - k0] = w_k G_ij(x, p_k) (overwritten).
+    """
+    n = k1 - k0
+    if kind == BLAKE:
+        _blake_block(x[0], x[1], x[2], P[0, k0:k1], P[1, k0:k1], P[2, k0:k1], P[3, k0:k1],
+                     g[0, :n], g[1, :n], g[2, :n], g[3, :n], g[4, :n], g[5, :n], g[6, :n],
+                     g[7, :n], g[8, :n])
+    else:
+        _oseen_block(x[0], x[1], x[2], P[0, k0:k1], P[1, k0:k1], P[2, k0:k1], P[3, k0:k1],
+                     g[0, :n], g[1, :n], g[2, :n], g[3, :n], g[4, :n], g[5, :n], g[6, :n],
+                     g[7, :n], g[8, :n])
 
 
 def evaluate(green, x: np.ndarray, y: np.ndarray) -> np.ndarray:

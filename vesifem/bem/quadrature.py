@@ -13,7 +13,10 @@ diameter:
   until every leaf is farther than near_ratio times its own size from the singularity (or the
   depth reaches max_depth); the leaf rule on each leaf;
 * intermediate (near_ratio <= r < far_ratio): the precomputed ``mid`` rule;
-* far (r >= far_ratio): the precomputed ``far`` rule.
+* far (r >= far_ratio): the precomputed ``far`` rule. 97 % of the kernel evaluations (2562
+  nodes) are these, so the loop evaluates them per chunk of ``FAR_CHUNK`` elements with the
+  structure-of-arrays :func:`vesifem.bem.green.green_block` (SIMD) and then adds each far
+  element's block; the other rules go element by element.
 
 The same loop assembles the dense matrix (``density`` None) or applies the operator to a density
 without storing it.
@@ -33,7 +36,11 @@ import numba as nb
 import numpy as np
 
 from vesifem.bem.elements import element_eval
-from vesifem.bem.green import green_eval, oseen_distance
+from vesifem.bem.green import green_block, green_eval, oseen_distance
+
+#: elements per block of far-field kernel evaluations (9 x 3 x 128 doubles of scratch
+#: per thread: 28 kB, in the L1/L2 caches)
+FAR_CHUNK = 128
 
 
 @nb.njit(cache=True, inline="always")
@@ -47,23 +54,22 @@ def _add(G, w, N, n, loc):
 
 
 @nb.njit(cache=True, inline="always")
-def _flush(i, loc, dofs_e, n, matrix_mode, density, scale, out):
-    """Write ``scale`` times an element's block into the matrix rows of target i (or apply it
-    to the density), and reset it."""
+def _flush(loc, dofs_e, n, matrix_mode, density, scale, rows, u):
+    """Add ``scale`` times an element's block to the target's rows (3, 3N) of the matrix, or
+    apply it to the density and add to the target's velocity u (3,); reset the block."""
     if matrix_mode:
         for a in range(n):
             col = 3 * dofs_e[a]
             for k in range(3):
                 for m in range(3):
-                    out[3 * i + k, col + m] += scale * loc[a, k, m]
+                    rows[k, col + m] += scale * loc[a, k, m]
                     loc[a, k, m] = 0.0
     else:
         for a in range(n):
             p = dofs_e[a]
             f0, f1, f2 = density[p, 0], density[p, 1], density[p, 2]
             for k in range(3):
-                out[i, k] += scale * (loc[a, k, 0] * f0 + loc[a, k, 1] * f1
-                                      + loc[a, k, 2] * f2)
+                u[k] += scale * (loc[a, k, 0] * f0 + loc[a, k, 1] * f1 + loc[a, k, 2] * f2)
                 loc[a, k, 0] = 0.0
                 loc[a, k, 1] = 0.0
                 loc[a, k, 2] = 0.0
@@ -177,6 +183,75 @@ def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, loc, G, y, b
                 _add(G, gl_w[ia] * gl_w[ib] * sa * det * J, b, n, loc)
 
 
+@nb.njit(cache=True)
+def _far_sources(far_rule, data, matrix_mode, density):
+    """The far rule's points as rows P (4, E nq): x, y, z and w J of point k = e nq + q; and,
+    to apply the operator, the density at each point fpt (E nq, 3) (empty in matrix mode)."""
+    far_pos, far_wj, far_N = far_rule
+    dofs, ndofs = data[1], data[2]
+    E, nq = far_wj.shape
+    P = np.empty((4, E * nq))
+    fpt = np.zeros((E * nq if not matrix_mode else 0, 3))
+    for e in range(E):
+        for q in range(nq):
+            k = e * nq + q
+            for m in range(3):
+                P[m, k] = far_pos[e, q, m]
+            P[3, k] = far_wj[e, q]
+            if not matrix_mode:
+                for a in range(ndofs[e]):
+                    for m in range(3):
+                        fpt[k, m] += far_N[e, q, a] * density[dofs[e, a], m]
+    return P, fpt
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _far_rows(e, k0, nq, n, dofs, far_N, g, scale, rows):
+    """Add far element e's block, scale Σ_q N_a(p_q) w_q G(x, p_q), from the weighted kernel
+    values g[:, k0 + q] of its nq points to the target's rows (3, 3N)."""
+    r0, r1, r2 = rows[0], rows[1], rows[2]
+    for a in range(n):
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
+        for q in range(nq):
+            c = far_N[e, q, a]
+            k = k0 + q
+            s0 += c * g[0, k]
+            s1 += c * g[1, k]
+            s2 += c * g[2, k]
+            s3 += c * g[3, k]
+            s4 += c * g[4, k]
+            s5 += c * g[5, k]
+            s6 += c * g[6, k]
+            s7 += c * g[7, k]
+            s8 += c * g[8, k]
+        col = 3 * dofs[e, a]
+        r0[col] += scale * s0
+        r0[col + 1] += scale * s1
+        r0[col + 2] += scale * s2
+        r1[col] += scale * s3
+        r1[col + 1] += scale * s4
+        r1[col + 2] += scale * s5
+        r2[col] += scale * s6
+        r2[col + 1] += scale * s7
+        r2[col + 2] += scale * s8
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _far_velocity(k0, kp, nq, g, fpt, scale, u):
+    """u (3,) += scale Σ_q w_q G(x, p_q) f(p_q) over a far element's nq points (kernel
+    values g[:, k0 + q], densities fpt[kp + q])."""
+    u0 = u1 = u2 = 0.0
+    for q in range(nq):
+        k, j = k0 + q, kp + q
+        f0, f1, f2 = fpt[j, 0], fpt[j, 1], fpt[j, 2]
+        u0 += g[0, k] * f0 + g[1, k] * f1 + g[2, k] * f2
+        u1 += g[3, k] * f0 + g[4, k] * f1 + g[5, k] * f2
+        u2 += g[6, k] * f0 + g[7, k] * f1 + g[8, k] * f2
+    u[0] += scale * u0
+    u[1] += scale * u1
+    u[2] += scale * u2
+
+
 @nb.njit(cache=True, parallel=True)
 def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing_uv,
                         centre, diam, far_rule, mid_rule, leaf_pts, leaf_w, gl_x, gl_w,
@@ -203,30 +278,59 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
     ndofs = data[2]
     E, nmax = dofs.shape
     M = targets.shape[0]
+    far_N = far_rule[2]
+    nq = far_N.shape[1]
+    P, fpt = _far_sources(far_rule, data, matrix_mode, density)
+    far2 = far_ratio * far_ratio
+    ncol = out.shape[1] if matrix_mode else 0
     for i in nb.prange(M):
         x = targets[i]
         G = np.empty((3, 3))
         y = np.empty(3)
         b = np.zeros(nmax)
         loc = np.zeros((nmax, 3, 3))
+        g = np.empty((9, FAR_CHUNK * nq))
+        # the target's three matrix rows, accumulated in a buffer that stays in cache, then
+        # copied (the rows of ``out`` are written once)
+        rows = np.zeros((3, ncol))
+        u = np.zeros(3)
         skip = np.zeros(E, dtype=np.bool_)
         for s in range(sing_ptr[i], sing_ptr[i + 1]):
             skip[sing_elem[s]] = True
         # stack for the adaptive subdivision: corners (3, 2) and depth per entry
         stack = np.empty((4 * max_depth + 8, 3, 2))
         depth = np.empty(4 * max_depth + 8, dtype=np.int64)
-        for e in range(E):
-            if skip[e]:
-                continue
-            _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
-                           leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b,
-                           stack, depth, counts[i])
-            _flush(i, loc, dofs[e], ndofs[e], matrix_mode, density, scale, out)
+        n_far = 0
+        for e0 in range(0, E, FAR_CHUNK):
+            e1 = min(E, e0 + FAR_CHUNK)
+            green_block(green, x, P, e0 * nq, e1 * nq, g)
+            for e in range(e0, e1):
+                if skip[e]:
+                    continue
+                d0, d1, d2 = x[0] - centre[e, 0], x[1] - centre[e, 1], x[2] - centre[e, 2]
+                if d0 * d0 + d1 * d1 + d2 * d2 < far2 * diam[e] * diam[e]:
+                    _regular_block(green, element, data, x, e, centre, diam, far_rule,
+                                   mid_rule, leaf_pts, leaf_w, far_ratio, near_ratio,
+                                   max_depth, loc, G, y, b, stack, depth, counts[i])
+                    _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
+                    continue
+                n_far += 1
+                if matrix_mode:
+                    _far_rows(e, (e - e0) * nq, nq, ndofs[e], dofs, far_N, g, scale, rows)
+                else:
+                    _far_velocity((e - e0) * nq, e * nq, nq, g, fpt, scale, u)
+        counts[i, 0] += n_far * nq
         for s in range(sing_ptr[i], sing_ptr[i + 1]):
             e = sing_elem[s]
             _singular_block(green, element, data, x, e, sing_uv[s, 0], sing_uv[s, 1], gl_x,
                             gl_w, loc, G, y, b, counts[i])
-            _flush(i, loc, dofs[e], ndofs[e], matrix_mode, density, scale, out)
+            _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
+        if matrix_mode:
+            for k in range(3):
+                out[3 * i + k, :] += rows[k]
+        else:
+            for k in range(3):
+                out[i, k] += u[k]
 
 
 @nb.njit(cache=True, parallel=True)
