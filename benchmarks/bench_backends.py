@@ -8,14 +8,16 @@ Two tables, each configuration in its own subprocess so that its peak RSS is its
   matrix-free where its matrix would not fit; not at 40962 nodes, where that reference alone
   takes hours) and the peak RSS;
 * ``steps``: the paper's set-up (oblate v = 0.635 at h0 = 1.1, wall shear Ca = 2,
-  fem-p1-lumped, semi-implicit dt = 0.025) for ``--steps`` steps with ``backend = "auto"``,
-  all set-up (operator, first JIT-cache loads excluded by a warm-up process) amortised: s/step,
-  GMRES iterations per step, factorisations, peak RSS.
+  fem-p1-lumped, semi-implicit dt = 0.025, one thread as a sweep worker) for ``--steps``
+  steps with ``backend = "auto"``, all set-up (operator, first JIT-cache loads excluded by
+  a warm-up process) amortised: s/step, GMRES iterations per step, factorisations, peak RSS.
 
-Also the kernel throughput of the point-sum kernel matrix (Blake evaluations/s) against a
-numpy matmul's Gflop/s measured in the same process.
+Also the kernel throughput on one thread (Blake evaluations/s of the scalar function, of the
+vectorised block kernel, of the point-sum kernel matrix and of the whole dense quadrature at
+2562 nodes) against a numpy matmul's Gflop/s measured in the same process.
 
-Writes benchmarks/output/bench_backends_apply.csv and bench_backends_steps.csv.
+Writes benchmarks/output/bench_backends_apply.csv, bench_backends_steps.csv and
+bench_backends_throughput.csv.
 
 Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
 [--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]``
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -120,36 +123,75 @@ def step_case(level: int, steps: int, preconditioner: str = "auto") -> dict:
 
 
 def throughput() -> dict:
-    """Blake evaluations/s of the point-sum kernel matrix and a numpy matmul's Gflop/s."""
-    from vesifem.bem.green import BLAKE
+    """One thread (run in a subprocess with the BLAS and numba pools at 1): Blake evaluations/s
+    of the scalar function (the near-field rules' kernel), of the vectorised block kernel (the
+    far-field rule's), of the point-sum kernel matrix (the block kernel plus its stores) and
+    of the whole dense quadrature at 2562 nodes; and a numpy matmul's Gflop/s."""
+    import numba
+
+    from vesifem.bem import BemOptions, BemSurface
+    from vesifem.bem.green import BLAKE, blake, green_block
     from vesifem.bem.point_sum import kernel_matrix
 
+    numba.set_num_threads(1)
     rng = np.random.default_rng(0)
     n = 2562
     y = rng.normal(size=(n, 3))
     y[:, 1] = np.abs(y[:, 1]) + 0.5
     out = np.empty((3 * n, 3 * n))
-    kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out)  # warm-up, page faults
-    t = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out)
-        t.append(time.perf_counter() - t0)
-    evals = n * n / float(np.median(t))
+
+    def median_time(fn, repeats=3):
+        fn()  # warm-up: JIT cache load, page faults
+        t = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            t.append(time.perf_counter() - t0)
+        return float(np.median(t))
+
+    @numba.njit
+    def scalar_loop(y, m):  # the scalar function, as the near-field rules call it
+        G = np.empty((3, 3))
+        s = 0.0
+        for i in range(m):
+            for j in range(y.shape[0]):
+                blake(y[i % y.shape[0]] + 0.25, y[j], G)
+                s += G[0, 0]
+        return s
+
+    scalar = n * n / median_time(lambda: scalar_loop(y, n))
+    matrix = n * n / median_time(
+        lambda: kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out))
+    P = np.vstack([y.T, np.ones(n)])
+    g = np.empty((9, n))
+
+    @numba.njit
+    def blocks(P, g, m):  # m targets against all n sources
+        for i in range(m):
+            green_block(BLAKE, P[:3, i % P.shape[1]].copy(), P, 0, P.shape[1], g, 0)
+
+    block = 2 * n * n / median_time(lambda: blocks(P, g, 2 * n))
+    mesh, X = _shape(4)
+    layer = BemSurface.from_mesh(mesh).single_layer(X, True, 1.0, BemOptions())
+    G = np.zeros(layer.shape)
+    assembly = median_time(lambda: layer.matrix(out=G))
+    evals = int(layer.kernel_evaluations.sum())
     a = rng.normal(size=(2000, 2000))
-    a @ a
-    tm = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        a @ a
-        tm.append(time.perf_counter() - t0)
+    mm = 2 * 2000**3 / median_time(lambda: a @ a) / 1e9
     # Blake: 2 Stokeslets, the image doublet and the 9 stores, counted as 110 flops
-    return dict(kernel_evals_per_s=evals, kernel_gflops=110 * evals / 1e9,
-                matmul_gflops=2 * 2000**3 / float(np.median(tm)) / 1e9)
+    return dict(threads=1, scalar_kernel_evals_per_s=scalar, block_kernel_evals_per_s=block,
+                point_sum_matrix_evals_per_s=matrix,
+                block_kernel_gflops=110 * block / 1e9, dense_assembly_2562_s=assembly,
+                dense_assembly_evals=evals, dense_assembly_evals_per_s=evals / assembly,
+                matmul_gflops=mm)
 
 
-def _sub(args: list[str]) -> dict | None:
-    r = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
+def _sub(args: list[str], single_thread: bool = False) -> dict | None:
+    env = dict(os.environ)
+    if single_thread:
+        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True,
+                       env=env)
     if r.returncode != 0:
         print(r.stderr[-2000:])
         return None
@@ -179,14 +221,14 @@ def main(levels, steps, step_levels, tables, compare_levels):
     runs = [(lv, "auto") for lv in step_levels] + \
         [(lv, pre) for lv in compare_levels for pre in ("dense", "near")]
     for level, pre in runs if "steps" in tables else []:
-        row = _sub(["--step", str(level), str(steps), pre])
+        row = _sub(["--step", str(level), str(steps), pre], single_thread=True)
         if row:
             step_rows.append(row)
             print(json.dumps(row))
             write_csv(OUT / "bench_backends_steps.csv", step_rows)
     if "throughput" not in tables:
         return
-    tp = throughput()
+    tp = _sub(["--throughput"], single_thread=True)
     print(json.dumps(tp))
     write_csv(OUT / "bench_backends_throughput.csv", [tp])
 
@@ -194,6 +236,8 @@ def main(levels, steps, step_levels, tables, compare_levels):
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--apply":
         print(json.dumps(apply_case(int(sys.argv[2]), sys.argv[3])))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--throughput":
+        print(json.dumps(throughput()))
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
         print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])))
     else:

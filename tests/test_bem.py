@@ -122,10 +122,11 @@ def test_block_kernel_equals_the_scalar_green_function(kind, green, rng):
     P[1] = np.abs(P[1]) + 0.05
     P[3] = rng.random(n)
     x = np.array([0.3, 0.7, -0.2])
-    g = np.full((9, 200), np.nan)
-    green_block(kind, x, P, 50, 250, g)
+    g = np.full((9, 210), np.nan)
+    green_block(kind, x, P, 50, 250, g, 10)
     ref = np.array([P[3, k] * evaluate(green, x, P[:3, k]).ravel() for k in range(50, 250)]).T
-    assert np.abs(g - ref).max() <= 1e-13 * np.abs(ref).max()
+    assert np.isnan(g[:, :10]).all()  # the columns before the offset are left alone
+    assert np.abs(g[:, 10:] - ref).max() <= 1e-13 * np.abs(ref).max()
 
 
 def test_matrix_and_apply_agree(rng):

@@ -24,10 +24,11 @@ with the sign + for force components parallel to the wall (j ≠ W) and - for th
 (j = W). G vanishes for x on the wall (tested), is symmetric under G_ij(x, y) = G_ji(y, x)
 (reciprocity, tested) and tends to the Oseen tensor as h -> ∞.
 
-``green_block(kind, x, P, k0, k1, g)`` evaluates the same tensors, times a weight, at many
-sources at once (structure of arrays), for the far-field rule of the quadrature loop: its
-inner loops compile to AVX2 instructions (4 doubles per instruction; 195 M Blake evaluations/s
-on one core of the project machine against 57 M for the scalar function in the same loop).
+``green_block(kind, x, P, k0, k1, g, o)`` evaluates the same tensors, times a weight, at many
+sources at once (structure of arrays), for the far-field rule of the quadrature loop and for
+the point sums: its inner loops compile to AVX2 instructions (4 doubles per instruction; the
+rates, measured against the scalar function, are in the README and
+benchmarks/output/bench_backends_throughput.csv).
 """
 
 from __future__ import annotations
@@ -212,7 +213,7 @@ def _oseen_block(x0, x1, x2, px, py, pz, w, g0, g1, g2, g3, g4, g5, g6, g7, g8):
 
 
 @nb.njit(cache=True, boundscheck=False)
-def green_block(kind, x, P, k0, k1, g):
+def green_block(kind, x, P, k0, k1, g, o):
     """Weighted kernel values at the sources k0 <= k < k1, structure of arrays.
 
     Args:
@@ -220,17 +221,20 @@ def green_block(kind, x, P, k0, k1, g):
         x: (3,) the target.
         P: (4, K) sources: rows 0-2 the points p_k, row 3 the weights w_k.
         k0, k1: the range of sources.
-        g: (9, >= k1 - k0) output: g[3 i + j, k - k0] = w_k G_ij(x, p_k) (overwritten).
+        g: (9, >= o + k1 - k0) output: g[3 i + j, o + k - k0] = w_k G_ij(x, p_k).
+        o: the first column of g written.
     """
     n = k1 - k0
     if kind == BLAKE:
         _blake_block(x[0], x[1], x[2], P[0, k0:k1], P[1, k0:k1], P[2, k0:k1], P[3, k0:k1],
-                     g[0, :n], g[1, :n], g[2, :n], g[3, :n], g[4, :n], g[5, :n], g[6, :n],
-                     g[7, :n], g[8, :n])
+                     g[0, o:o + n], g[1, o:o + n], g[2, o:o + n], g[3, o:o + n],
+                     g[4, o:o + n], g[5, o:o + n], g[6, o:o + n], g[7, o:o + n],
+                     g[8, o:o + n])
     else:
         _oseen_block(x[0], x[1], x[2], P[0, k0:k1], P[1, k0:k1], P[2, k0:k1], P[3, k0:k1],
-                     g[0, :n], g[1, :n], g[2, :n], g[3, :n], g[4, :n], g[5, :n], g[6, :n],
-                     g[7, :n], g[8, :n])
+                     g[0, o:o + n], g[1, o:o + n], g[2, o:o + n], g[3, o:o + n],
+                     g[4, o:o + n], g[5, o:o + n], g[6, o:o + n], g[7, o:o + n],
+                     g[8, o:o + n])
 
 
 def evaluate(green, x: np.ndarray, y: np.ndarray) -> np.ndarray:

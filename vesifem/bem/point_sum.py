@@ -16,7 +16,33 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from vesifem.bem.green import blake_image, green_eval
+from vesifem.bem.green import blake_image, green_block, green_eval
+
+
+@nb.njit(cache=True)
+def _sources_soa(sources, weights):
+    """(4, N) rows x, y, z, w of the point sources (the layout of ``green_block``)."""
+    N = sources.shape[0]
+    P = np.empty((4, N))
+    for j in range(N):
+        for m in range(3):
+            P[m, j] = sources[j, m]
+        P[3, j] = weights[j]
+    return P
+
+
+@nb.njit(cache=True)
+def _row_kernels(green, x, P, i, skip_self, g):
+    """g[:, j] = w_j G(x, y_j) for all sources j; zero at j = i where ``skip_self`` (the self
+    source is not evaluated: its kernel is singular)."""
+    N = P.shape[1]
+    if skip_self and i < N:
+        green_block(green, x, P, 0, i, g, 0)
+        green_block(green, x, P, i + 1, N, g, i + 1)
+        for c in range(9):
+            g[c, i] = 0.0
+    else:
+        green_block(green, x, P, 0, N, g, 0)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -35,23 +61,25 @@ def kernel_matrix(green, targets, sources, weights, skip_self, scale, out):
     """
     M = targets.shape[0]
     N = sources.shape[0]
+    P = _sources_soa(sources, weights)
     for i in nb.prange(M):
-        G = np.empty((3, 3))
-        x = targets[i]
-        row = out[3 * i: 3 * i + 3]
-        for j in range(N):
-            if skip_self and j == i:
-                for k in range(3):
-                    row[k, 3 * j] = 0.0
-                    row[k, 3 * j + 1] = 0.0
-                    row[k, 3 * j + 2] = 0.0
-                continue
-            green_eval(green, x, sources[j], G)
-            c = scale * weights[j]
-            for k in range(3):
-                row[k, 3 * j] = c * G[k, 0]
-                row[k, 3 * j + 1] = c * G[k, 1]
-                row[k, 3 * j + 2] = c * G[k, 2]
+        g = np.empty((9, N))
+        _row_kernels(green, targets[i], P, i, skip_self, g)
+        for k in range(3):
+            row = out[3 * i + k]
+            for j in range(N):
+                row[3 * j] = scale * g[3 * k, j]
+                row[3 * j + 1] = scale * g[3 * k + 1, j]
+                row[3 * j + 2] = scale * g[3 * k + 2, j]
+
+
+@nb.njit(cache=True, fastmath=True, boundscheck=False, error_model="numpy")
+def _contract(g0, g1, g2, f0, f1, f2):
+    """Σ_j (g0 f0 + g1 f1 + g2 f2)_j (vectorised)."""
+    s = 0.0
+    for j in range(g0.size):
+        s += g0[j] * f0[j] + g1[j] * f1[j] + g2[j] * f2[j]
+    return s
 
 
 @nb.njit(cache=True, parallel=True)
@@ -60,22 +88,14 @@ def kernel_apply(green, targets, sources, weights, density, skip_self, scale, ou
     :func:`kernel_matrix`, ``density`` (N, 3) the f_j)."""
     M = targets.shape[0]
     N = sources.shape[0]
+    P = _sources_soa(sources, weights)
+    F = np.ascontiguousarray(density.T)
     for i in nb.prange(M):
-        G = np.empty((3, 3))
-        x = targets[i]
-        u0 = u1 = u2 = 0.0
-        for j in range(N):
-            if skip_self and j == i:
-                continue
-            green_eval(green, x, sources[j], G)
-            c = weights[j]
-            f0, f1, f2 = c * density[j, 0], c * density[j, 1], c * density[j, 2]
-            u0 += G[0, 0] * f0 + G[0, 1] * f1 + G[0, 2] * f2
-            u1 += G[1, 0] * f0 + G[1, 1] * f1 + G[1, 2] * f2
-            u2 += G[2, 0] * f0 + G[2, 1] * f1 + G[2, 2] * f2
-        out[i, 0] = scale * u0
-        out[i, 1] = scale * u1
-        out[i, 2] = scale * u2
+        g = np.empty((9, N))
+        _row_kernels(green, targets[i], P, i, skip_self, g)
+        for k in range(3):
+            out[i, k] = scale * _contract(g[3 * k], g[3 * k + 1], g[3 * k + 2], F[0], F[1],
+                                          F[2])
 
 
 @nb.njit(cache=True, parallel=True)

@@ -303,7 +303,7 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         n_far = 0
         for e0 in range(0, E, FAR_CHUNK):
             e1 = min(E, e0 + FAR_CHUNK)
-            green_block(green, x, P, e0 * nq, e1 * nq, g)
+            green_block(green, x, P, e0 * nq, e1 * nq, g, 0)
             for e in range(e0, e1):
                 if skip[e]:
                     continue
