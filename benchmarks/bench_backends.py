@@ -154,23 +154,28 @@ def throughput() -> dict:
         G = np.empty((3, 3))
         s = 0.0
         for i in range(m):
+            x = y[i % y.shape[0]] + 0.25
             for j in range(y.shape[0]):
-                blake(y[i % y.shape[0]] + 0.25, y[j], G)
+                blake(x, y[j], G)
                 s += G[0, 0]
         return s
 
     scalar = n * n / median_time(lambda: scalar_loop(y, n))
     matrix = n * n / median_time(
         lambda: kernel_matrix(BLAKE, y, y, np.ones(n), True, 1.0, out))
-    P = np.vstack([y.T, np.ones(n)])
-    g = np.empty((9, n))
 
     @numba.njit
-    def blocks(P, g, m):  # m targets against all n sources
+    def blocks(y, m):  # as the quadrature loop calls it: chunks of 384 sources, numba arrays
+        n = y.shape[0]
+        P = np.ones((4, n))
+        P[:3] = y.T
+        g = np.empty((9, 384))
         for i in range(m):
-            green_block(BLAKE, P[:3, i % P.shape[1]].copy(), P, 0, P.shape[1], g, 0)
+            x = y[i % n] + 0.25
+            for k0 in range(0, n, 384):
+                green_block(BLAKE, x, P, k0, min(n, k0 + 384), g, 0)
 
-    block = 2 * n * n / median_time(lambda: blocks(P, g, 2 * n))
+    block = 2 * n * n / median_time(lambda: blocks(y, 2 * n))
     mesh, X = _shape(4)
     layer = BemSurface.from_mesh(mesh).single_layer(X, True, 1.0, BemOptions())
     G = np.zeros(layer.shape)
