@@ -3,7 +3,8 @@ accurate as Loop), measured through the velocity error that the dynamics sees.
 
 Each candidate post-processes what the existing operators expose (mass, stiffness, energy
 gradient, nodes); none is an operator of the package. On both spheroids of v = 0.635 and the
-structured and gmsh families (:mod:`vesifem.analysis.bending`), relative L2 errors of:
+mesh families of :data:`vesifem.analysis.bending.MESH_FAMILIES` (structured, gmsh, gmsh-graded),
+relative L2 errors of:
 
 * ``curvature``: the mean curvature H = -½ κ⃗·n of the mixed curvature vector κ⃗ = -M⁻¹K X at
   the nodes (n exact, to isolate κ⃗), for fem-p2 and fem-p1-lumped: how accurate the geometry's
@@ -14,7 +15,21 @@ structured and gmsh families (:mod:`vesifem.analysis.bending`), relative L2 erro
   - ``p2-smoothed``: fem-p2's weak force with a Helmholtz filter, f = -(M + α h² K)⁻¹ ∂E/∂X
     (α = 0.1; it trades mesh-scale noise for an O(h²) smoothing bias);
   - ``p2-vertex-projected``: fem-p2's weak force L2-projected onto the P1 functions on the
-    vertices of the curved mesh and interpolated back.
+    vertices of the curved mesh and interpolated back;
+  - ``exact-hn``: the best case of a scheme that carries the mean curvature and the normal as
+    unknowns (Kovács, Li & Lubich, Numer. Math. 2021, who evolve them with their own
+    equations instead of differentiating the geometry): H, K and n interpolated from the exact
+    spheroid, f = κ(2 L_h H + 4H(H² - K)) n with L_h = -M⁻¹K the discrete surface's weak
+    Laplace-Beltrami operator (the operator's own mass, lumped for fem-p1-lumped). Its error
+    is what such a scheme cannot beat on that mesh: the weak Laplacian's and the
+    interpolation's, none from the geometry's second derivatives;
+  - ``jet-4`` (P1 meshes): H, K and n recovered without the exact surface by a degree-4
+    polynomial height function fitted by least squares to each vertex's 2-ring in its tangent
+    frame (osculating jets, Cazals & Pouget, CAGD 22, 2005: curvatures to O(h^(d-1)) for
+    degree d), then the same strong form with L_h;
+  - ``jet-4-lap``: as ``jet-4``, with ΔsH = H_uu + H_vv of a degree-4 fit of the recovered H
+    over the same 2-ring (exact at the vertex, where the fitted tangent plane makes the
+    metric's first derivatives vanish) instead of L_h.
 
 Run: ``python benchmarks/bench_force_candidates.py [--levels 2,3,4]``; writes
 ``benchmarks/output/force_candidates.csv``.
@@ -98,6 +113,83 @@ def p2_vertex_projected(op, X, mesh) -> np.ndarray:
     return interp @ -sla.splu(M1).solve(interp.T @ st.gradient)
 
 
+def exact_hn(op, X, a, c) -> np.ndarray:
+    th, ph = spheroid_angles(X, a, c)
+    H, K, _ = spheroid_curvatures(a, c, th)
+    return strong_force(op, X, H, K, spheroid_normal(a, c, th, ph))
+
+
+def two_rings(T, n) -> list[np.ndarray]:
+    """The vertices within two edges of each vertex (itself included)."""
+    i = np.concatenate([T[:, 0], T[:, 1], T[:, 2]])
+    j = np.concatenate([T[:, 1], T[:, 2], T[:, 0]])
+    A = sp.csr_matrix((np.ones(2 * i.size), (np.r_[i, j], np.r_[j, i])), shape=(n, n))
+    R = sp.identity(n, format="csr") + A
+    R = (R @ R).tocsr()
+    return [R.indices[R.indptr[k]:R.indptr[k + 1]] for k in range(n)]
+
+
+def _frame(nrm):
+    t1 = np.cross(nrm, [1.0, 0.0, 0.0] if abs(nrm[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t1 /= np.linalg.norm(t1)
+    return t1, np.cross(nrm, t1)
+
+
+def _fit(u, v, w, deg):
+    """Least-squares coefficients of w ≈ Σ c u^a v^(j-a), j = 0..deg (u, v scaled to ~1)."""
+    A = np.stack([u**a * v ** (j - a) for j in range(deg + 1) for a in range(j, -1, -1)], 1)
+    return np.linalg.lstsq(A, w, rcond=None)[0]
+
+
+def jet_curvatures(X, T, deg=4, passes=2):
+    """H, K (paper signs: H > 0 on a sphere) and the unit normal at every vertex from the
+    degree-``deg`` height function over its 2-ring; the second pass fits in the frame of the
+    first pass's normal."""
+    nb = two_rings(T, X.shape[0])
+    N = vertex_normals(X, T)
+    H, K = np.zeros(X.shape[0]), np.zeros(X.shape[0])
+    for _ in range(passes):
+        Nn = N.copy()
+        for i in range(X.shape[0]):
+            t1, t2 = _frame(N[i])
+            d = X[nb[i]] - X[i]
+            u, v, w = d @ t1, d @ t2, d @ N[i]
+            s = np.sqrt((u * u + v * v).max())
+            c = _fit(u / s, v / s, w, deg)  # 1 | u v | u² uv v² | ...
+            wu, wv = c[1] / s, c[2] / s
+            wuu, wuv, wvv = 2 * c[3] / s**2, c[4] / s**2, 2 * c[5] / s**2
+            g = np.sqrt(1 + wu * wu + wv * wv)
+            E, F, G = 1 + wu * wu, wu * wv, 1 + wv * wv
+            L, M, Q = wuu / g, wuv / g, wvv / g
+            H[i] = -(E * Q - 2 * F * M + G * L) / (2 * (E * G - F * F))
+            K[i] = (L * Q - M * M) / (E * G - F * F)
+            Nn[i] = (N[i] - wu * t1 - wv * t2) / g
+        N = Nn
+    return H, K, N
+
+
+def jet_laplacian(X, T, N, F, deg=4) -> np.ndarray:
+    """ΔsF at every vertex: F_uu + F_vv of a degree-``deg`` fit of F over the 2-ring in the
+    tangent frame of N."""
+    nb = two_rings(T, X.shape[0])
+    out = np.zeros(X.shape[0])
+    for i in range(X.shape[0]):
+        t1, t2 = _frame(N[i])
+        d = X[nb[i]] - X[i]
+        u, v = d @ t1, d @ t2
+        s = np.sqrt((u * u + v * v).max())
+        c = _fit(u / s, v / s, F[nb[i]], deg)
+        out[i] = 2 * (c[3] + c[5]) / s**2
+    return out
+
+
+def strong_force(op, X, H, K, N, lap=None) -> np.ndarray:
+    """f = κ(2ΔsH + 4H(H² - K))n, ΔsH = L_h H unless given."""
+    if lap is None:
+        lap = -sla.splu(sp.csc_matrix(op.mass(X))).solve(op.stiffness(X) @ H)
+    return (2 * lap + 4 * H * (H * H - K))[:, None] * N
+
+
 def main(levels=(2, 3, 4)):
     rows = []
     for kind in ("oblate", "prolate"):
@@ -119,12 +211,21 @@ def main(levels=(2, 3, 4)):
                     fex = spheroid_bending_force(X, a, c)
                     row["velocity_operator"] = velocity_error(op, X, op.force(X), fex)
                     if order == 1:
-                        cands = {"strong-p1": strong_p1(op, X, np.asarray(m.triangles))}
+                        T = np.asarray(m.triangles)
+                        Hj, Kj, Nj = jet_curvatures(X, T)
+                        cands = {"strong-p1": strong_p1(op, X, T),
+                                 "jet-4": strong_force(op, X, Hj, Kj, Nj),
+                                 "jet-4-lap": strong_force(op, X, Hj, Kj, Nj,
+                                                           jet_laplacian(X, T, Nj, Hj))}
                     else:
                         cands = {"p2-smoothed": p2_smoothed(op, X),
                                  "p2-vertex-projected": p2_vertex_projected(op, X, m)}
+                    cands["exact-hn"] = exact_hn(op, X, a, c)
                     for cname, f in cands.items():
                         rows.append(dict(row, candidate=cname,
+                                         candidate_curvature=(rel(Hj - He, He)
+                                                              if cname.startswith("jet")
+                                                              else np.nan),
                                          velocity=velocity_error(op, X, f, fex)))
                     print(rows[-1], flush=True)
     OUT.mkdir(exist_ok=True)

@@ -8,7 +8,9 @@
 #   (valence 6 except at 12 vertices); P2 meshes lift their edge nodes onto it;
 # * ``gmsh``: gmsh's unstructured Frontal-Delaunay triangulation of the spheroid, the meshes
 #   that the scenes' gmsh shapes give (the DOLFINx operators only: Loop needs a control mesh
-#   whose triangles have at most one irregular vertex).
+#   whose triangles have at most one irregular vertex);
+# * ``gmsh-graded``: the same with the element size graded by the curvature (a fixed number
+#   of elements per radius of curvature at the prolate's tips and the oblate's rim).
 #
 # The operators:
 #
@@ -99,7 +101,7 @@ def main(out: Path = Path("demos/output/bending"), quick: bool = False):
         for i, key in enumerate(("velocity_l2" if shape != "triaxial" else "energy_err",
                                  "energy_err" if shape != "triaxial" else "force_l2")):
             ax = axs[i, j]
-            for mesh, style in (("structured", "o-"), ("gmsh", "s--")):
+            for mesh, style in (("structured", "o-"), ("gmsh", "s--"), ("gmsh-graded", "^:")):
                 for name in OPERATORS:
                     sel = [r for r in rows if r["shape"] == shape and r["operator"] == name
                            and r["mesh"] == mesh and np.isfinite(r[key])]
@@ -169,12 +171,12 @@ def _structured_rows(shape, axes, fex, eex, levels, vel_levels, quick):
 
 
 def _gmsh_rows(shape, axes, fex, eex, levels, vel_levels, quick):
-    """The DOLFINx operators on the gmsh family (same node counts)."""
-    return [_row(shape, "gmsh", operator_errors(name, axes, (level,), fex, eex,
-                                                velocity=level in vel_levels,
-                                                repeat=3 if quick else 5,
-                                                family=MESH_FAMILIES["gmsh"])[0])
-            for name in FE_OPERATORS for level in levels]
+    """The DOLFINx operators on the two gmsh families (same node counts)."""
+    return [_row(shape, mesh, operator_errors(name, axes, (level,), fex, eex,
+                                              velocity=level in vel_levels,
+                                              repeat=3 if quick else 5,
+                                              family=MESH_FAMILIES[mesh])[0])
+            for mesh in ("gmsh", "gmsh-graded") for name in FE_OPERATORS for level in levels]
 
 
 def _energy_of(name, axes, level):

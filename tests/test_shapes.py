@@ -106,6 +106,49 @@ def test_gmsh_bad_input():
         gmsh_ellipsoid([1.0, 1.0, 1.0], 0.0)
     with pytest.raises(ValueError, match="order"):
         gmsh_ellipsoid([1.0, 1.0, 1.0], 0.2, order=3)
+    with pytest.raises(ValueError, match="grading"):
+        gmsh_ellipsoid([1.0, 1.0, 1.0], 0.2, grading=1.5)
+
+
+def test_ellipsoid_max_curvature():
+    """Against independent closed forms: 1/R on a sphere; at the end (a, 0, 0) of the x axis
+    of the ellipsoid (a, b, c) the principal curvatures are a/b² and a/c²; on a spheroid
+    H + sqrt(H² - K) from the spheroid formulas of :mod:`vesifem.geometry.spheroid`."""
+    from vesifem.geometry import ellipsoid_max_curvature, spheroid_curvatures
+    from vesifem.geometry.spheroid import spheroid_point
+
+    p = np.array([[0.6, 0.0, 0.8], [0.0, -1.0, 0.0]]) * 2.5
+    assert np.allclose(ellipsoid_max_curvature(p, [2.5, 2.5, 2.5]), 0.4, rtol=1e-13)
+    a, b, c = 1.3, 0.9, 0.6
+    assert np.isclose(ellipsoid_max_curvature([a, 0.0, 0.0], [a, b, c]),
+                      max(a / b**2, a / c**2), rtol=1e-13)
+    for a, c in ((1.3, 0.59), (0.59, 2.87)):
+        th = np.linspace(0.0, np.pi, 9)
+        H, K, _ = spheroid_curvatures(a, c, th)
+        k = ellipsoid_max_curvature(spheroid_point(a, c, th, 0.3), [a, a, c])
+        assert np.allclose(k, H + np.sqrt(np.maximum(H * H - K, 0.0)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("grading", [0.0, 1.0])
+def test_graded_gmsh_mesh_follows_the_curvature(grading):
+    """The prolate of v = 0.635 (a = 0.59, c = 2.87): with grading α the target size is
+    size·min(1, (R/R_v)^α); R = a²/c at the tips and a at the equator, so the tip-to-equator
+    edge-length ratio is (a/c)^α = 0.21 for α = 1 (1 uniform). gmsh realises a target size to
+    within about ±30 % edge by edge; the ratio of the two medians is asserted within a factor
+    1.5 of the target ratio."""
+    from vesifem.geometry import spheroid_for_reduced_volume
+
+    a, _, c = spheroid_for_reduced_volume(0.635, "prolate")
+    m = gmsh_ellipsoid([a, a, c], 0.25, grading=grading)
+    P = np.asarray(m.points)
+    T = np.asarray(m.triangles)
+    z = np.abs(P[T].mean(axis=1)[:, 2]) / c
+    L = np.linalg.norm(P[T[:, 1]] - P[T[:, 0]], axis=1)
+    ratio = np.median(L[z > 0.97]) / np.median(L[z < 0.2])
+    target = (a / c) ** grading
+    assert target / 1.5 < ratio < target * 1.5, (ratio, target)
+    assert m.signed_volume() > 0
+    assert m.topology.euler_characteristic() == 2
 
 
 def test_plane_section_of_a_sphere_is_a_closed_circle():

@@ -8,7 +8,12 @@ tests, the work-precision demo and benchmarks share one definition of each error
   add edge nodes lifted radially onto it;
 * :func:`gmsh_meshes` ("gmsh", unstructured): gmsh's Frontal-Delaunay triangulation of the
   ellipsoid at the element size that gives the same number of vertices as level l of the
-  structured family (within a few per cent), the mesh a user gets from the scenes' gmsh shapes.
+  structured family (within a few per cent), the mesh a user gets from the scenes' gmsh shapes;
+* :func:`graded_gmsh_meshes` ("gmsh-graded"): the same with the element size graded by the
+  curvature (``grading`` = :data:`GRADING` of :func:`~vesifem.geometry.gmsh_ellipsoid`: a
+  fixed number of elements per radius of curvature at the prolate tips and the oblate rim),
+  at the same vertex count. The uniform gmsh meshes put about one element on the 0.12 tip
+  radius of the v = 0.635 prolate; the structured family is graded by its affine map.
 
 The errors:
 
@@ -53,16 +58,18 @@ def structured_vertex_count(level: int) -> int:
     return 10 * 4**level + 2
 
 
-def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4) -> SurfaceMesh:
+def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4,
+                grading: float = 0.0) -> SurfaceMesh:
     """The unstructured (gmsh) family: about as many vertices as ``ellipsoid_meshes(axes,
     level)``, within 4 % (the element size is corrected by the square root of the vertex-count
-    ratio, at most ``tries`` meshings); ``order=2`` adds gmsh's curved edge nodes."""
+    ratio, at most ``tries`` meshings); ``order=2`` adds gmsh's curved edge nodes;
+    ``grading`` as in :func:`~vesifem.geometry.gmsh_ellipsoid` (0: uniform size)."""
     axes = np.asarray(axes, dtype=np.float64)
     target = structured_vertex_count(level)
     area = float(scale_to_ellipsoid(subdivision_sphere(3), axes).triangle_areas().sum())
     size = float(np.sqrt(2.0 * area / (np.sqrt(3.0) * target)))
     for _ in range(tries):
-        m = gmsh_ellipsoid(axes, size, order=order)
+        m = gmsh_ellipsoid(axes, size, order=order, grading=grading)
         nv = m.vertex_indices().size
         if abs(nv / target - 1.0) <= 0.04:
             break
@@ -70,8 +77,20 @@ def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4) -> SurfaceMesh
     return m
 
 
+#: curvature grading of the "gmsh-graded" family (1: a fixed number of elements per radius of
+#: curvature where it is below the volume radius; 0.5 was measured too, and graded less)
+GRADING = 1.0
+
+
+def graded_gmsh_meshes(axes, level: int, order: int = 1) -> SurfaceMesh:
+    """The curvature-graded gmsh family (:data:`GRADING`), same vertex counts as
+    :func:`gmsh_meshes` (six meshings at most: the graded count converges more slowly)."""
+    return gmsh_meshes(axes, level, order, tries=6, grading=GRADING)
+
+
 #: the mesh families by name, as (axes, level, order) -> SurfaceMesh
-MESH_FAMILIES = {"structured": ellipsoid_meshes, "gmsh": gmsh_meshes}
+MESH_FAMILIES = {"structured": ellipsoid_meshes, "gmsh": gmsh_meshes,
+                 "gmsh-graded": graded_gmsh_meshes}
 
 
 @dataclass

@@ -5,6 +5,7 @@ from vesifem.geometry.measures import ShapeMeasures, area_volume, measures
 from vesifem.geometry.mesh import MeshError, SurfaceMesh, Topology
 from vesifem.geometry.shapes import (
     edge_table,
+    ellipsoid_max_curvature,
     ellipsoid_mesh,
     icosphere,
     map_to_ellipsoid,
@@ -30,6 +31,7 @@ __all__ = [
     "Topology",
     "area_volume",
     "edge_table",
+    "ellipsoid_max_curvature",
     "ellipsoid_mesh",
     "gmsh_ellipsoid",
     "icosphere",

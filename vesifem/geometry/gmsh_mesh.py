@@ -13,7 +13,7 @@ import logging
 import numpy as np
 
 from vesifem.geometry.mesh import SurfaceMesh
-from vesifem.geometry.shapes import project_to_ellipsoid
+from vesifem.geometry.shapes import ellipsoid_max_curvature, project_to_ellipsoid
 
 logger = logging.getLogger(__name__)
 
@@ -39,13 +39,19 @@ def _gmsh_session():
 
 
 def gmsh_ellipsoid(axes, size: float, order: int = 1, center=(0.0, 0.0, 0.0),
-                   seed: int = 0) -> SurfaceMesh:
+                   seed: int = 0, grading: float = 0.0) -> SurfaceMesh:
     """Triangulate the ellipsoid with semi-axes ``axes`` with gmsh.
 
     The OpenCASCADE unit sphere is dilated to the ellipsoid and meshed with the Frontal-Delaunay
-    algorithm at a uniform target element size; all nodes (the edge nodes of order-2 triangles
-    included) are then moved radially onto the exact ellipsoid, and the triangles are oriented
-    outward.
+    algorithm; all nodes (the edge nodes of order-2 triangles included) are then moved radially
+    onto the exact ellipsoid, and the triangles are oriented outward.
+
+    The target element size is ``size`` everywhere for ``grading`` = 0. For ``grading`` α > 0
+    it is size · min(1, (R / R_v)^α), with R = 1/k_max the smallest principal radius of
+    curvature (:func:`~vesifem.geometry.shapes.ellipsoid_max_curvature`) and R_v = (abc)^(1/3)
+    the radius of the sphere of the same volume: the high-curvature parts (the tips of a
+    prolate, the rim of an oblate) get smaller elements; α = 1 puts a fixed number of
+    elements on every radius of curvature there.
 
     Args:
         axes: (3,) semi-axes along x, y, z.
@@ -53,6 +59,7 @@ def gmsh_ellipsoid(axes, size: float, order: int = 1, center=(0.0, 0.0, 0.0),
         order: 1 for flat triangles, 2 for 6-node curved triangles (gmsh node order).
         center: (3,) centre of the ellipsoid.
         seed: gmsh's random seed (``Mesh.RandomSeed``) for reproducible meshes.
+        grading: the exponent α in [0, 1] of the curvature-graded size (0: uniform).
 
     Returns:
         The :class:`SurfaceMesh` (nodes renumbered 0..N-1, corner vertices first).
@@ -64,13 +71,15 @@ def gmsh_ellipsoid(axes, size: float, order: int = 1, center=(0.0, 0.0, 0.0),
         raise ValueError(f"element size must be > 0, got {size!r}")
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, got {order!r}")
+    if not 0.0 <= grading <= 1.0:
+        raise ValueError(f"grading must lie in [0, 1], got {grading!r}")
     # OpenCASCADE's dilated sphere is a BSpline surface that gmsh fails to mesh for some axis
     # orders (e.g. two equal axes in x and z); mesh a permutation that works and permute the
     # coordinates back. Spheroids are meshed with their symmetry axis along the sphere's pole.
     perms = sorted(itertools.permutations(range(3)),
                    key=lambda p: -abs(np.log(a[p[2]]) - 0.5 * np.log(a[p[0]] * a[p[1]])))
     for perm in perms:
-        result = _mesh_dilated_sphere(a[list(perm)], size, order, seed)
+        result = _mesh_dilated_sphere(a[list(perm)], size, order, seed, grading)
         if result is not None:
             break
     else:
@@ -102,14 +111,28 @@ def gmsh_ellipsoid(axes, size: float, order: int = 1, center=(0.0, 0.0, 0.0),
     return SurfaceMesh(pts, tri)
 
 
-def _mesh_dilated_sphere(axes: np.ndarray, size: float, order: int, seed: int):
+def _graded_size(axes: np.ndarray, size: float, grading: float):
+    """The size callback of :func:`gmsh_ellipsoid`'s graded meshes (in the meshed frame)."""
+    r_v = float(np.cbrt(np.prod(axes)))
+
+    def size_at(dim, tag, x, y, z, lc=0.0):  # gmsh 4.8 passes no ``lc``, later versions do
+        k = float(ellipsoid_max_curvature(np.array([x, y, z]), axes))
+        return size * min(1.0, (1.0 / (k * r_v)) ** grading)
+
+    return size_at
+
+
+def _mesh_dilated_sphere(axes: np.ndarray, size: float, order: int, seed: int,
+                         grading: float = 0.0):
     """Mesh the OCC unit sphere dilated to ``axes``; None if gmsh produced no triangles."""
     with _gmsh_session() as gmsh:
         gmsh.model.add("vesifem_ellipsoid")
         s = gmsh.model.occ.addSphere(0.0, 0.0, 0.0, 1.0)
         gmsh.model.occ.dilate([(3, s)], 0.0, 0.0, 0.0, *axes.tolist())
         gmsh.model.occ.synchronize()
-        gmsh.option.setNumber("Mesh.MeshSizeMin", size)
+        if grading > 0.0:
+            gmsh.model.mesh.setSizeCallback(_graded_size(axes, size, grading))
+        gmsh.option.setNumber("Mesh.MeshSizeMin", size if grading == 0.0 else 0.0)
         gmsh.option.setNumber("Mesh.MeshSizeMax", size)
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)

@@ -139,6 +139,30 @@ def project_to_ellipsoid(points: np.ndarray, axes, center=(0.0, 0.0, 0.0)) -> np
     return p / s[:, None] + np.asarray(center, dtype=np.float64)
 
 
+def ellipsoid_max_curvature(points: np.ndarray, axes) -> np.ndarray:
+    """Largest principal curvature k_max = H + sqrt(H² - K) of the centred ellipsoid with
+    semi-axes ``axes`` at points on it.
+
+    With q = x²/a⁴ + y²/b⁴ + z²/c⁴, the Gaussian curvature is K = 1/((abc)² q²) and the mean
+    curvature H = (a² + b² + c² - |x|²)/(2 (abc)² q^(3/2)) (both positive on the convex
+    surface).
+
+    Args:
+        points: (M, 3) points on the ellipsoid (or a single (3,) point).
+        axes: (3,) semi-axes along x, y, z.
+
+    Returns:
+        (M,) k_max, in 1/length (a float for a single point).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    a = np.asarray(axes, dtype=np.float64)
+    q = ((p / a**2) ** 2).sum(axis=-1)
+    abc2 = float(np.prod(a)) ** 2
+    K = 1.0 / (abc2 * q * q)
+    H = ((a * a).sum() - (p * p).sum(axis=-1)) / (2.0 * abc2 * q**1.5)
+    return H + np.sqrt(np.maximum(H * H - K, 0.0))
+
+
 def map_to_ellipsoid(mesh: SurfaceMesh, axes, center=(0.0, 0.0, 0.0)) -> SurfaceMesh:
     """Map a closed mesh that is star-shaped about ``center`` onto an ellipsoid.
 
