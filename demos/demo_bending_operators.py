@@ -7,8 +7,8 @@
 # * ``structured``: the icosahedron Loop-subdivided l times, mapped affinely onto the shape
 #   (valence 6 except at 12 vertices); P2 meshes lift their edge nodes onto it;
 # * ``gmsh``: gmsh's unstructured Frontal-Delaunay triangulation of the spheroid, the meshes
-#   that the scenes' gmsh shapes give (the DOLFINx operators only: Loop needs a control mesh
-#   whose triangles have at most one irregular vertex);
+#   that `vesifem.geometry.gmsh_ellipsoid` makes (the DOLFINx operators only: Loop needs a
+#   control mesh whose triangles have at most one irregular vertex);
 # * ``gmsh-graded``: the same with the element size graded by the curvature (a fixed number
 #   of elements per radius of curvature at the prolate's tips and the oblate's rim).
 #

@@ -8,7 +8,9 @@ tests, the work-precision demo and benchmarks share one definition of each error
   add edge nodes lifted radially onto it;
 * :func:`gmsh_meshes` ("gmsh", unstructured): gmsh's Frontal-Delaunay triangulation of the
   ellipsoid at the element size that gives the same number of vertices as level l of the
-  structured family (within a few per cent), the mesh a user gets from the scenes' gmsh shapes;
+  structured family (within a few per cent), the mesh that
+  :func:`~vesifem.geometry.gmsh_ellipsoid` makes (the scenes mesh their spheroids with the
+  structured family; ``kind = "file"`` takes any other mesh);
 * :func:`graded_gmsh_meshes` ("gmsh-graded"): the same with the element size graded by the
   curvature (``grading`` = :data:`GRADING` of :func:`~vesifem.geometry.gmsh_ellipsoid`: a
   fixed number of elements per radius of curvature at the prolate tips and the oblate rim),
