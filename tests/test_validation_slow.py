@@ -161,9 +161,10 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5. With
     the umbrella alone (length_equalisation = 0) the largest ratio was 8.04 (Ca = 2, free
     space, reached by γ̇t 13); the bound is that reference: the length-equalising smoothing
-    must stay below it. Measured with 0.7 (2026-12-17; smallest angle / largest ratio):
-    Ca = 2 free space 17.5° / 5.68, Ca = 2 wall 18.8° / 5.83, Ca = 10 free space 16.3° /
-    5.70, Ca = 0.7 wall 17.5° / 5.76; Ca = 0.7 free space and Ca = 10 wall not run yet."""
+    must stay below it. Measured with 0.7 (2026-12-17, the test's own set-up; smallest
+    angle / largest ratio): Ca = 2 free space 17.5° / 5.68, Ca = 2 wall 18.8° / 5.83,
+    Ca = 10 free space 16.3° / 5.70, Ca = 0.7 wall 17.5° / 5.76, Ca = 0.7 free space
+    18.6° / 6.77 (median row 4.3, 14 % of the rows above 5), Ca = 10 wall 16.0° / 5.81."""
     res = run(_tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7), out=tmp_path,
               progress=False)
     d = res.diagnostics
