@@ -45,6 +45,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from vesifem.analysis.bending import MESH_FAMILIES, P2_LEVEL_SHIFT
+from vesifem.analysis.bending import strong_form_force as strong_force
 from vesifem.geometry import spheroid_for_reduced_volume
 from vesifem.geometry.mesh import edge_node_parents
 from vesifem.geometry.spheroid import (
@@ -181,13 +182,6 @@ def jet_laplacian(X, T, N, F, deg=4) -> np.ndarray:
         c = _fit(u / s, v / s, F[nb[i]], deg)
         out[i] = 2 * (c[3] + c[5]) / s**2
     return out
-
-
-def strong_force(op, X, H, K, N, lap=None) -> np.ndarray:
-    """f = κ(2ΔsH + 4H(H² - K))n, ΔsH = L_h H unless given."""
-    if lap is None:
-        lap = -sla.splu(sp.csc_matrix(op.mass(X))).solve(op.stiffness(X) @ H)
-    return (2 * lap + 4 * H * (H * H - K))[:, None] * N
 
 
 def main(levels=(2, 3, 4)):

@@ -187,6 +187,33 @@ def test_velocity_error_on_gmsh_meshes(kind, name):
     assert r.velocity_l2 < GMSH_VELOCITY_BOUND[(name, kind)]
 
 
+def test_exact_curvature_bound_reaches_loop_on_the_graded_prolate():
+    """What limits the DOLFINx forces is their curvature: with the exact H, K and n
+    interpolated at the vertices of the curvature-graded gmsh prolate (v = 0.635, 2588
+    nodes) and ΔsH by fem-p1-lumped's weak Laplacian, the strong-form force's velocity error
+    is within 1.5x Loop's on the structured mesh of the same size (the issue's target ratio).
+    Measured 2026-12-17: 0.018 against Loop's 0.026; fem-p1-lumped's own force 0.94 on the
+    same graded mesh (benchmarks/output/force_candidates.csv)."""
+    from vesifem.analysis.bending import graded_gmsh_meshes, strong_form_force
+    from vesifem.geometry.spheroid import spheroid_angles, spheroid_curvatures, spheroid_normal
+    from vesifem.operators import make_operator
+
+    a, _, c = spheroid_for_reduced_volume(0.635, "prolate")
+    exact = lambda P: spheroid_bending_force(P, a, c)  # noqa: E731
+    loop = operator_errors("loop", [a, a, c], (4,), exact, None, repeat=1)[0].velocity_l2
+    m = graded_gmsh_meshes([a, a, c], 4)
+    X = np.asarray(m.points)
+    op = make_operator("fem-p1-lumped", m)
+    th, ph = spheroid_angles(X, a, c)
+    H, K, _ = spheroid_curvatures(a, c, th)
+    f = strong_form_force(op, X, H, K, spheroid_normal(a, c, th, ph))
+    S = op.bem_surface().single_layer(X)
+    ue = S.apply(exact(X))
+    err = np.sqrt(((S.apply(f) - ue) ** 2).sum() / (ue**2).sum())
+    assert abs(m.n_points / 2562 - 1) < 0.05
+    assert err < 1.5 * loop, (err, loop)
+
+
 def test_fem_against_loop_on_the_same_meshes():
     """Cross-validation without an analytic force (triaxial ellipsoid 1.3 x 1.0 x 0.7, Loop on
     the same control meshes as reference). Measured relative L2 velocity differences

@@ -33,6 +33,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
 
 from vesifem.geometry import project_to_ellipsoid, scale_to_ellipsoid, to_order2
 from vesifem.geometry.gmsh_mesh import gmsh_ellipsoid
@@ -158,6 +160,33 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
         rows.append(ErrorRow(name, level, m.n_points, h, e_en, fl2, fmax, vl2, seconds, jit,
                              f, P))
     return rows
+
+
+def strong_form_force(op, points: np.ndarray, H: np.ndarray, K: np.ndarray,
+                      normal: np.ndarray, laplacian: np.ndarray | None = None,
+                      kappa: float = 1.0) -> np.ndarray:
+    """The Helfrich force density f = κ(2ΔsH + 4H(H² - K))n from given nodal curvatures.
+
+    Given H and n, the only discretisation is ΔsH, by default the weak Laplace-Beltrami
+    operator of the discrete surface, L_h H = -M⁻¹K H (the operator's own mass: lumped for
+    fem-p1-lumped). With the exact H, K and n interpolated, its error is the bound of a scheme
+    that carries the mean curvature and the normal as unknowns (Kovács, Li & Lubich, Numer.
+    Math. 2021) instead of differentiating the geometry.
+
+    Args:
+        op: a FE operator (``mass`` and ``stiffness`` at ``points``).
+        points: (N, 3) node positions.
+        H, K: (N,) mean and Gaussian curvature at the nodes (H > 0 on a sphere).
+        normal: (N, 3) outward unit normals.
+        laplacian: (N,) ΔsH to use instead of L_h H.
+        kappa: bending modulus.
+
+    Returns:
+        (N, 3) force density on the fluid at the nodes.
+    """
+    if laplacian is None:
+        laplacian = -sla.splu(sp.csc_matrix(op.mass(points))).solve(op.stiffness(points) @ H)
+    return kappa * (2.0 * laplacian + 4.0 * H * (H * H - K))[:, None] * normal
 
 
 def loop_force_on(mesh: SurfaceMesh, loop_force: np.ndarray) -> np.ndarray:
