@@ -32,7 +32,9 @@ relative L2 errors of:
     metric's first derivatives vanish) instead of L_h.
 
 Run: ``python benchmarks/bench_force_candidates.py [--levels 2,3,4]``; writes
-``benchmarks/output/force_candidates.csv``.
+``benchmarks/output/force_candidates.csv``. ``--fine`` instead runs level 5 (≈ 10240 nodes,
+where the demo stops computing velocities) for Loop and the P1 candidates on the structured
+and graded families (≈ 12 min): ``benchmarks/output/force_candidates_fine.csv``.
 """
 
 from __future__ import annotations
@@ -227,7 +229,43 @@ def main(levels=(2, 3, 4)):
     return rows
 
 
+def fine(level=5):
+    """Loop and the P1 candidates at one fine level (structured and graded families)."""
+    from vesifem.analysis.bending import operator_errors
+
+    rows = []
+    for kind in ("oblate", "prolate"):
+        a, _, c = spheroid_for_reduced_volume(0.635, kind)
+        axes = np.array([a, a, c])
+        exact = lambda P, a=a, c=c: spheroid_bending_force(P, a, c)  # noqa: E731
+        r = operator_errors("loop", axes, (level,), exact, None, repeat=1)[0]
+        rows.append(dict(shape=kind, mesh="structured", level=level, nodes=r.n_nodes,
+                         candidate="loop", velocity=r.velocity_l2))
+        print(rows[-1], flush=True)
+        for family in ("structured", "gmsh-graded"):
+            m = MESH_FAMILIES[family](axes, level, 1)
+            X, T = np.asarray(m.points), np.asarray(m.triangles)
+            op = make_operator("fem-p1-lumped", m)
+            fex = spheroid_bending_force(X, a, c)
+            Hj, Kj, Nj = jet_curvatures(X, T)
+            cands = {"fem-p1-lumped": op.force(X), "exact-hn": exact_hn(op, X, a, c),
+                     "jet-4": strong_force(op, X, Hj, Kj, Nj),
+                     "jet-4-lap": strong_force(op, X, Hj, Kj, Nj, jet_laplacian(X, T, Nj, Hj))}
+            for cname, f in cands.items():
+                rows.append(dict(shape=kind, mesh=family, level=level, nodes=m.n_points,
+                                 candidate=cname, velocity=velocity_error(op, X, f, fex)))
+                print(rows[-1], flush=True)
+    OUT.mkdir(exist_ok=True)
+    write_csv(OUT / "force_candidates_fine.csv", rows)
+    return rows
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--levels", default="2,3,4")
-    main(tuple(int(x) for x in ap.parse_args().levels.split(",")))
+    ap.add_argument("--fine", action="store_true", help="level 5 only (see the docstring)")
+    args = ap.parse_args()
+    if args.fine:
+        fine()
+    else:
+        main(tuple(int(x) for x in args.levels.split(",")))
