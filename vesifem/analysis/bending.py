@@ -82,7 +82,8 @@ def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4,
 
 
 #: curvature grading of the "gmsh-graded" family (1: a fixed number of elements per radius of
-#: curvature where it is below the volume radius; 0.5 was measured too, and graded less)
+#: curvature where it is below the volume radius). Of α = 0.5 and 1, measured on both
+#: spheroids at 2562 nodes, 1 gave the smaller exact-curvature velocity errors.
 GRADING = 1.0
 
 
