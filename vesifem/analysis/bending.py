@@ -82,8 +82,9 @@ def gmsh_meshes(axes, level: int, order: int = 1, tries: int = 4,
 
 
 #: curvature grading of the "gmsh-graded" family (1: a fixed number of elements per radius of
-#: curvature where it is below the volume radius). Of α = 0.5 and 1, measured on both
-#: spheroids at 2562 nodes, 1 gave the smaller exact-curvature velocity errors.
+#: curvature where it is below the volume radius). Measured at 2562 nodes, the exact-curvature
+#: velocity error with the P1 lumped Laplacian (oblate / prolate): 0.057 / 0.021 for α = 1,
+#: 0.089 / 0.10 for 0.5; on P2 the prolate preferred 0.5 (0.053 against 0.073).
 GRADING = 1.0
 
 
