@@ -186,6 +186,13 @@ def jet_laplacian(X, T, N, F, deg=4) -> np.ndarray:
     return out
 
 
+def jet_forces(op, X, T):
+    """The two jet candidates on a P1 mesh, and the jets' nodal H."""
+    H, K, N = jet_curvatures(X, T)
+    return {"jet-4": strong_force(op, X, H, K, N),
+            "jet-4-lap": strong_force(op, X, H, K, N, jet_laplacian(X, T, N, H))}, H
+
+
 def main(levels=(2, 3, 4)):
     rows = []
     for kind in ("oblate", "prolate"):
@@ -208,11 +215,8 @@ def main(levels=(2, 3, 4)):
                     row["velocity_operator"] = velocity_error(op, X, op.force(X), fex)
                     if order == 1:
                         T = np.asarray(m.triangles)
-                        Hj, Kj, Nj = jet_curvatures(X, T)
-                        cands = {"strong-p1": strong_p1(op, X, T),
-                                 "jet-4": strong_force(op, X, Hj, Kj, Nj),
-                                 "jet-4-lap": strong_force(op, X, Hj, Kj, Nj,
-                                                           jet_laplacian(X, T, Nj, Hj))}
+                        jets, Hj = jet_forces(op, X, T)
+                        cands = {"strong-p1": strong_p1(op, X, T), **jets}
                     else:
                         cands = {"p2-smoothed": p2_smoothed(op, X),
                                  "p2-vertex-projected": p2_vertex_projected(op, X, m)}
@@ -247,10 +251,8 @@ def fine(level=5):
             X, T = np.asarray(m.points), np.asarray(m.triangles)
             op = make_operator("fem-p1-lumped", m)
             fex = spheroid_bending_force(X, a, c)
-            Hj, Kj, Nj = jet_curvatures(X, T)
             cands = {"fem-p1-lumped": op.force(X), "exact-hn": exact_hn(op, X, a, c),
-                     "jet-4": strong_force(op, X, Hj, Kj, Nj),
-                     "jet-4-lap": strong_force(op, X, Hj, Kj, Nj, jet_laplacian(X, T, Nj, Hj))}
+                     **jet_forces(op, X, T)[0]}
             for cname, f in cands.items():
                 rows.append(dict(shape=kind, mesh=family, level=level, nodes=m.n_points,
                                  candidate=cname, velocity=velocity_error(op, X, f, fex)))
