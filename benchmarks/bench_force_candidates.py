@@ -35,18 +35,21 @@ Run: ``python benchmarks/bench_force_candidates.py [--levels 2,3,4]``; writes
 ``benchmarks/output/force_candidates.csv``. ``--fine`` instead runs level 5 (≈ 10240 nodes,
 where the demo stops computing velocities) for Loop and the P1 candidates on the structured
 and graded families (≈ 12 min): ``benchmarks/output/force_candidates_fine.csv``.
+``--bands`` splits the exact-curvature bound's velocity error at level 4 by band of the
+surface (toward the prolate's tips, the oblate's rim): ``benchmarks/output/force_error_bands.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from vesifem.analysis.bending import MESH_FAMILIES, P2_LEVEL_SHIFT
+from vesifem.analysis.bending import MESH_FAMILIES, P2_LEVEL_SHIFT, velocity_error
 from vesifem.analysis.bending import strong_form_force as strong_force
 from vesifem.geometry import spheroid_for_reduced_volume
 from vesifem.geometry.mesh import edge_node_parents
@@ -64,11 +67,6 @@ OUT = Path(__file__).parent / "output"
 
 def rel(err, ref) -> float:
     return float(np.sqrt((np.asarray(err) ** 2).sum() / (np.asarray(ref) ** 2).sum()))
-
-
-def velocity_error(op, X, f, fex) -> float:
-    S = op.bem_surface().single_layer(X)
-    return rel(S.apply(f - fex), S.apply(fex))
 
 
 def angle_deficit(P, T) -> np.ndarray:
@@ -262,12 +260,54 @@ def fine(level=5):
     return rows
 
 
+def bands(level=4):
+    """Where the exact-curvature bound's velocity error comes from: the exact force with the
+    strong form's (exact H, K, n; ΔsH = L_h H) nodal values substituted in one band of the
+    surface at a time, bands by |z|/c (prolate: toward the tips) or ρ/a (oblate: toward the
+    rim), and the nodal relative error of L_h H there."""
+    edges = (0.0, 0.5, 0.8, 0.95, 1.01)
+    rows = []
+    for kind in ("oblate", "prolate"):
+        a, _, c = spheroid_for_reduced_volume(0.635, kind)
+        axes = np.array([a, a, c])
+        for family in ("structured", "gmsh-graded"):
+            m = MESH_FAMILIES[family](axes, level, 1)
+            X = np.asarray(m.points)
+            op = make_operator("fem-p1-lumped", m)
+            th, ph = spheroid_angles(X, a, c)
+            H, K, _ = spheroid_curvatures(a, c, th)
+            n = spheroid_normal(a, c, th, ph)
+            fex = spheroid_bending_force(X, a, c)
+            f = strong_force(op, X, H, K, n)
+            lap = ((fex * n).sum(1) - 4 * H * (H * H - K)) / 2  # the exact ΔsH
+            err = ((f - fex) * n).sum(1) / 2  # L_h H - ΔsH
+            r = (np.abs(X[:, 2]) / c if kind == "prolate"
+                 else np.hypot(X[:, 0], X[:, 1]) / a)
+            for lo, hi in itertools.pairwise(edges):
+                s = (r >= lo) & (r < hi)
+                g = fex.copy()
+                g[s] = f[s]
+                rows.append(dict(shape=kind, mesh=family, nodes=m.n_points, band_low=lo,
+                                 band_high=min(hi, 1.0), band_nodes=int(s.sum()),
+                                 laplacian_error=rel(err[s], lap[s]),
+                                 velocity=velocity_error(op, X, g, fex),
+                                 velocity_all=velocity_error(op, X, f, fex)))
+                print(rows[-1], flush=True)
+    OUT.mkdir(exist_ok=True)
+    write_csv(OUT / "force_error_bands.csv", rows)
+    return rows
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--levels", default="2,3,4")
     ap.add_argument("--fine", action="store_true", help="level 5 only (see the docstring)")
+    ap.add_argument("--bands", action="store_true",
+                    help="the exact-curvature bound's error by band of the surface (level 4)")
     args = ap.parse_args()
-    if args.fine:
+    if args.bands:
+        bands()
+    elif args.fine:
         fine()
     else:
         main(tuple(int(x) for x in args.levels.split(",")))

@@ -23,7 +23,8 @@
 # κ[2ΔsH + 4H(H² - K)]n; on a triaxial ellipsoid (no closed form) the energy reference is the
 # finest Loop surface and the force reference Loop on the same mesh. Errors: relative L2 and max
 # of the nodal force, relative L2 of the velocity S(f_h - f) that the force error produces
-# through the single layer (what the dynamics sees), and the energy. Time: median of repeated
+# through the single layer (what the dynamics sees; `vesifem.analysis.bending.velocity_error`),
+# and the energy. Time: median of repeated
 # ``force`` calls (JIT and form compilation excluded; reported separately as ``first_call_s``).
 #
 # Run: `python demos/demo_bending_operators.py [--out DIR] [--quick]`.
@@ -60,7 +61,10 @@ def main(out: Path = Path("demos/output/bending"), quick: bool = False):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     levels = (2, 3) if quick else (2, 3, 4, 5)
-    vel_levels = set(levels[:3])  # the single layer at 10242 nodes is left out (minutes)
+    # velocities at every level: from 3000 nodes on through the corrected point-sum single
+    # layer (the backend a scene of that size gets; it agrees with the dense quadrature's
+    # velocity errors to 1 % at 2562 nodes)
+    vel_levels = set(levels)
     rows = []
     for shape, (axes, fex, eex) in shapes().items():
         if fex is None and eex is None:
@@ -77,6 +81,7 @@ def main(out: Path = Path("demos/output/bending"), quick: bool = False):
         print(" ".join(f"{r[c]:>13.3g}" if isinstance(r[c], float) else f"{r[c]!s:>13s}"
                        for c in cols))
     write_csv(out / "bending_operators.csv", rows)
+    (out / "velocity_table.md").write_text(velocity_table(rows))
     # ## Fitted orders (slope of log error against log h, h ~ N^-1/2)
     print("\nfitted orders in h:")
     for shape, mesh, name in sorted({(r["shape"], r["mesh"], r["operator"]) for r in rows}):
@@ -117,9 +122,10 @@ def main(out: Path = Path("demos/output/bending"), quick: bool = False):
     plt.close(fig)
     print(f"\nwrote {out / 'bending_operators.csv'} and {out / 'work_precision.png'}")
     # ## The recommendation
-    # The production operator is the DOLFINx operator whose worst velocity error at the finest
-    # velocity level, over both spheroids and both mesh families, is smallest.
-    fin = max(vel_levels)
+    # The production operator is the DOLFINx operator whose worst velocity error at the
+    # production size, 2562 nodes (level 4, the campaign's mesh-converged runs; level 3 in
+    # the quick mode), over both spheroids and every mesh family, is smallest.
+    fin = min(4, max(vel_levels))
     worst = {name: max(r["velocity_l2"] for r in rows
                        if r["operator"] == name and r["level"] == fin and r["shape"] != "triaxial")
              for name in FE_OPERATORS}
@@ -138,6 +144,29 @@ def main(out: Path = Path("demos/output/bending"), quick: bool = False):
              if r["shape"] == shape and r["level"] == fin and r["mesh"] == "structured"}
         assert min(v, key=v.get) == "loop", v
     return rows
+
+
+def velocity_table(rows) -> str:
+    """Markdown: the velocity error of every operator and mesh family per level, each with the
+    median seconds of one force evaluation, oblate / prolate."""
+    levels = sorted({r["level"] for r in rows})
+    out = ["| operator | mesh | " + " | ".join(
+        f"level {lv} (≈ {10 * 4**lv + 2} nodes)" for lv in levels) + " |",
+        "|---|---|" + "---|" * len(levels)]
+    for mesh in ("structured", "gmsh", "gmsh-graded"):
+        for name in OPERATORS:
+            cells = []
+            for lv in levels:
+                sel = {r["shape"]: r for r in rows if r["mesh"] == mesh
+                       and r["operator"] == name and r["level"] == lv}
+                if "oblate" not in sel or "prolate" not in sel:
+                    break
+                o, p = sel["oblate"], sel["prolate"]
+                cells.append(f"{o['velocity_l2']:.2g} / {p['velocity_l2']:.2g} "
+                             f"({o['force_s']:.2g} / {p['force_s']:.2g} s)")
+            if len(cells) == len(levels):
+                out.append(f"| {name} | {mesh} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
 
 
 def _row(shape, mesh, r):

@@ -23,7 +23,10 @@ The errors:
   surface nodes; for Loop L times its coefficients);
 * ``velocity_l2``: relative L2 error of the velocity S(f_h - f) that the force error causes
   through the free-space single layer of the same surface - the error the dynamics sees (a weak,
-  negative-order norm of the force error);
+  negative-order norm of the force error); :func:`velocity_error`, with the single-layer
+  backend that a scene of that size gets (``backend = "auto"``: the dense quadrature up to
+  3000 nodes, the corrected point sum beyond, whose apply departs from the dense one by
+  8.5e-4 at 10242 nodes, `benchmarks/output/bench_backends_apply.csv`);
 * ``energy``: relative error of the discrete energy.
 """
 
@@ -36,6 +39,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from vesifem.bem.backends import make_single_layer
+from vesifem.bem.single_layer import BemOptions
 from vesifem.geometry import project_to_ellipsoid, scale_to_ellipsoid, to_order2
 from vesifem.geometry.gmsh_mesh import gmsh_ellipsoid
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
@@ -150,18 +155,31 @@ def operator_errors(name: str, axes, levels, exact_force=None, exact_energy=None
             ref = np.linalg.norm(fex, axis=1)
             fl2 = float(np.sqrt((err**2).mean() / (ref**2).mean()))
             fmax = float(err.max() / ref.max())
-            vl2 = np.nan
-            if velocity:
-                S = op.bem_surface().single_layer(X)
-                dens_ex = op.coefficients_from_values(fex)
-                du = S.apply(st.force - dens_ex)
-                ue = S.apply(dens_ex)
-                vl2 = float(np.sqrt((du**2).sum() / (ue**2).sum()))
+            vl2 = (velocity_error(op, X, st.force, op.coefficients_from_values(fex))
+                   if velocity else np.nan)
         else:
             fl2 = fmax = vl2 = np.nan
         rows.append(ErrorRow(name, level, m.n_points, h, e_en, fl2, fmax, vl2, seconds, jit,
                              f, P))
     return rows
+
+
+def velocity_error(op, points: np.ndarray, density: np.ndarray,
+                   exact_density: np.ndarray) -> float:
+    """Relative L2 error ‖S(f_h - f)‖ / ‖S f‖ of the velocity at the collocation points, S
+    the free-space single layer of ``op``'s surface at ``points`` with the backend of
+    ``BemOptions(backend="auto")``.
+
+    Args:
+        op: an operator (``bem_surface``).
+        points: (N, 3) the operator's points (Loop: control points).
+        density, exact_density: (N, 3) the force density f_h and the reference f, as the
+            operator's density coefficients (:meth:`coefficients_from_values`).
+    """
+    S = make_single_layer(op.bem_surface(), points, False, 1.0, BemOptions(backend="auto"))
+    du = S.apply(np.asarray(density) - exact_density)
+    ue = S.apply(exact_density)
+    return float(np.sqrt((du**2).sum() / (ue**2).sum()))
 
 
 def strong_form_force(op, points: np.ndarray, H: np.ndarray, K: np.ndarray,
