@@ -80,6 +80,21 @@ def test_bisection_reports_out_of_range_failed_and_non_monotone():
                        0.01).status == "non_monotone"
 
 
+def test_a_case_that_failed_after_its_transition_has_transitioned():
+    """The transition criterion: a completed case answers by its t_tr; a failed case whose
+    β crossed 0 before the fault has transitioned (the 2562-node case at v = 0.725, Ca =
+    0.0624 crossed at γ̇t 4.52 and fell below the 5° angle floor at 4.88); a failed case
+    without a crossing gives no answer."""
+    from vesifem.sweep.bisect import transitioned
+
+    assert transitioned({"status": "completed", "t_tr": 4.5}) is True
+    assert transitioned({"status": "completed", "t_tr": ""}) is False
+    assert transitioned({"status": "completed", "t_tr": None}) is False
+    assert transitioned({"status": "failed", "t_tr": "4.52"}) is True
+    assert transitioned({"status": "failed", "t_tr": ""}) is None
+    assert transitioned({"status": "failed", "t_tr": math.nan}) is None
+
+
 # -- saddle-node fit -------------------------------------------------------------------------
 
 def _synthetic(seed: int, noise: float, ca_c=0.5, A=2.0, t_inf=3.0, p=0.5):
@@ -442,6 +457,30 @@ def test_a_grid_over_ca_run_in_two_parts_is_fitted_as_one(tmp_path):
     assert main(["analyze", str(tmp_path / "part1"), str(tmp_path / "part2"),
                  "--out", str(tmp_path / "s")]) == 0
     assert len(read_csv(tmp_path / "s" / "ca_c.csv")) == 2
+
+
+def test_a_case_that_failed_after_its_transition_keeps_its_point_in_the_fit(tmp_path):
+    """Synthetic t_tr (Ca_c = 0.5): the table with two of its cases marked failed after
+    their transition (t_tr kept) gives the fit of the whole table; failed without a t_tr
+    they drop out of it."""
+    from vesifem.cli.main import main
+    from vesifem.io.tables import read_csv, write_csv
+
+    ca, t = _synthetic(0, 0.0)
+    rows = [dict(case=f"ca={c:g}", group=f"ca={c:g}", reduced_volume=0.635, wall="true",
+                 ca=c, status="completed", reason="", t_tr=tt, beta=0.3, nodes=642,
+                 tol=1e-3, horizon=40.0) for c, tt in zip(ca, t, strict=True)]
+    failed = [dict(r, status="failed", reason="mesh: below the floor") if i in (0, 3) else r
+              for i, r in enumerate(rows)]
+    lost = [dict(r, t_tr="") if r["status"] == "failed" else r for r in failed]
+    for name, table in (("all", rows), ("failed", failed), ("lost", lost)):
+        (tmp_path / name).mkdir()
+        write_csv(tmp_path / name / "results.csv", table)
+        assert main(["analyze", str(tmp_path / name), "--out", str(tmp_path / f"{name}-a")]) == 0
+    fits = {name: read_csv(tmp_path / f"{name}-a" / "fits.csv")[0]
+            for name in ("all", "failed", "lost")}
+    assert fits["failed"]["ca_c"] == fits["all"]["ca_c"]
+    assert int(fits["failed"]["n"]) == len(rows) and int(fits["lost"]["n"]) == len(rows) - 2
 
 
 def test_bisection_rounds_do_not_depend_on_the_order_results_arrive(tmp_path):

@@ -13,7 +13,9 @@ fits it to the transitioning cases of one (v, wall) group:
 
 The bisection's bracket (``brackets.csv``) is reported beside it: a case that has not
 transitioned by the horizon counts as below, so the bracket's upper end is an upper bound of
-Ca_c at that horizon, not an estimate of it.
+Ca_c at that horizon, not an estimate of it. Which cases transitioned, here and in the
+bisection, is :func:`vesifem.sweep.bisect.transitioned`: a case that failed after β crossed 0
+keeps its transition time.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 from scipy import optimize, stats
 
 from vesifem.io.tables import read_csv
+from vesifem.sweep.bisect import transitioned
 
 logger = logging.getLogger(__name__)
 
@@ -226,12 +229,11 @@ def threshold_table(rows: list[dict], brackets: list[dict]) -> tuple[list[dict],
     out, fits = [], []
     for key in sorted(groups):
         rs = groups[key]
-        done = [r for r in rs if r["status"] == "completed"]
         first = rs[0]
         common = dict(v=key[0], wall=key[1], group=key[2], nodes=first.get("nodes", ""),
                       dt_or_tol=first["tol"] if first.get("tol") else first.get("dt"),
                       horizon=first.get("horizon", ""))
-        tr = [(float(r["ca"]), float(r["t_tr"])) for r in done if math.isfinite(_num(r["t_tr"]))]
+        tr = [(float(r["ca"]), float(r["t_tr"])) for r in rs if transitioned(r)]
         if len(tr) >= 4:
             ca, t = map(np.array, zip(*sorted(tr), strict=True))
             f = fit_saddle_node(ca, t)
@@ -253,7 +255,7 @@ def volume_fits(rows: list[dict]) -> list[dict]:
     t_tr = A/√(v - v_c) + t∞ (the paper's Fig. 3b, at Ca = 0.5 there)."""
     groups: dict[tuple, list[tuple[float, float]]] = {}
     for r in rows:
-        if r["status"] == "completed" and math.isfinite(_num(r["t_tr"])):
+        if transitioned(r):
             groups.setdefault((_num(r["ca"]), r.get("wall", "true") == "true"), []).append(
                 (_num(r["reduced_volume"]), _num(r["t_tr"])))
     out = []
@@ -285,7 +287,7 @@ def _plots(rows, table, fits, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for key in sorted(groups):
         pts = sorted((float(r["ca"]), float(r["t_tr"])) for r in groups[key]
-                     if r["status"] == "completed" and math.isfinite(_num(r["t_tr"])))
+                     if transitioned(r))
         if not pts:
             continue
         ca, t = map(np.array, zip(*pts, strict=True))
@@ -317,9 +319,9 @@ def _plots(rows, table, fits, out: Path) -> list[Path]:
             if key[1] != wall:
                 continue
             for r in rs:
-                if r["status"] != "completed":
+                prolate = transitioned(r)
+                if prolate is None:
                     continue
-                prolate = math.isfinite(_num(r["t_tr"]))
                 ax.plot(key[0] + (0 if wall else 0.002), float(r["ca"]),
                         "^" if prolate else "v", ms=4, alpha=0.6,
                         color="tab:red" if prolate else "tab:blue", mfc="none" if not wall
@@ -371,9 +373,8 @@ def _volume_plot(rows, out: Path, plt) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for f in fits:
         pts = sorted((_num(r["reduced_volume"]), _num(r["t_tr"])) for r in rows
-                     if r["status"] == "completed" and _num(r["ca"]) == f["ca"]
-                     and (r.get("wall", "true") == "true") == f["wall"]
-                     and math.isfinite(_num(r["t_tr"])))
+                     if transitioned(r) and _num(r["ca"]) == f["ca"]
+                     and (r.get("wall", "true") == "true") == f["wall"])
         v, t = map(np.array, zip(*pts, strict=True))
         line = ax.plot(v, t, "o", label=f"Ca = {f['ca']:g}{'' if f['wall'] else ' (free)'}")[0]
         vv = f["v_c"] + np.geomspace(1e-3, 1.0, 200) * (v.max() - f["v_c"])

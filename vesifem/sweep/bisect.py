@@ -1,7 +1,8 @@
 """Bracketing a threshold by bisection, as a pure function of the results so far.
 
 A criterion maps a finished case's row (:mod:`vesifem.sweep.cases`) to True (above the
-threshold: e.g. the run transitioned), False (below) or None (no answer: the case failed).
+threshold: e.g. the run transitioned), False (below) or None (no answer: the case failed
+before it could say).
 The threshold x_c of a monotone criterion is bracketed by the largest value known below and
 the smallest known above; :func:`next_values` says what to run next, given every result so far,
 so that a sweep that is stopped and restarted continues the same bisection.
@@ -21,11 +22,21 @@ from dataclasses import dataclass
 
 
 def transitioned(row: dict) -> bool | None:
-    """Criterion "transition": β crossed 0 (oblate to prolate) before the horizon."""
-    if row.get("status") != "completed":
-        return None
+    """Criterion "transition": β crossed 0 (oblate to prolate) before the horizon.
+
+    A completed case answers True or False. A failed case whose β had crossed 0 before the
+    fault (a transition time recorded: e.g. the mesh fell below the angle floor while the
+    new prolate tank-treaded) answers True, since the transition had happened; a failed case
+    without one gives no answer (None).
+    """
     t = row.get("t_tr")
-    return t is not None and math.isfinite(float(t))
+    try:
+        crossed = t is not None and math.isfinite(float(t))
+    except (TypeError, ValueError):  # "" in a results table: no transition
+        crossed = False
+    if row.get("status") == "completed":
+        return crossed
+    return True if crossed else None
 
 
 #: criteria by name (the ``[bisect] criterion`` of a sweep file)
