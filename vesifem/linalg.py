@@ -123,6 +123,12 @@ def sparse_lu(A: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
         return lu.solve
     from petsc4py import PETSc
 
+    # petsc4py >= 3.18 does not destroy a PETSc object when its Python wrapper is freed: it
+    # queues it for PETSc.garbage_cleanup. Without this call every factorisation dropped by
+    # the caller stayed in memory (measured: a 2562-node sweep case grew by 0.6 GB/min until
+    # its Dask worker was killed at its memory limit); here the earlier ones are destroyed.
+    if hasattr(PETSc, "garbage_cleanup"):
+        PETSc.garbage_cleanup(PETSc.COMM_SELF)
     n = A.shape[0]
     it = PETSc.IntType
     mat = PETSc.Mat().createAIJ(size=A.shape, comm=PETSc.COMM_SELF,
