@@ -32,10 +32,11 @@ from vesifem.io.tables import median_time, write_csv
 
 OUT = Path(__file__).parent / "output"
 
-#: the option sets compared (name -> BemOptions fields; "default" is the shipped one)
+#: the option sets compared (name -> BemOptions fields): the shipped rules until 2026-12-18
+#: (near 1.5, far 4), the shipped ones since (near 1, far 3), and neighbours
 VARIANTS = {
-    "default": {},
-    "near 1.0": dict(near_ratio=1.0),
+    "near 1.5, far 4": dict(near_ratio=1.5, far_ratio=4.0),
+    "near 1.0, far 4": dict(near_ratio=1.0, far_ratio=4.0),
     "near 1.25, far 3": dict(near_ratio=1.25, far_ratio=3.0),
     "near 1.0, far 3": dict(near_ratio=1.0, far_ratio=3.0),
     "near 1.0, far 3, duffy 6": dict(near_ratio=1.0, far_ratio=3.0, n_duffy=6),
