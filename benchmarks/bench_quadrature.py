@@ -14,8 +14,13 @@ of the collocated single layer, ≈ 1e-3 on these meshes (the corrected point-su
 accepted for the dynamics, departs from the dense quadrature by 1.9e-3 at 2562 nodes:
 ``bench_backends_apply.csv``).
 
-Run: ``.venv/bin/python benchmarks/bench_quadrature.py [--levels 3,4] [--repeat 5]``; writes
-``benchmarks/output/bench_quadrature.csv``.
+``--p2`` measures instead, without timings, what the same choices do to the curved P2
+elements: the maximum errors of tests/test_bem.py's exact sphere solutions (a rigid rotation
+and a uniform density, P2 levels 1-3 = 162, 642, 2562 nodes) and their fitted orders, where
+the P2 discretisation error (1e-5 at 2562 nodes) is as small as the quadrature's.
+
+Run: ``.venv/bin/python benchmarks/bench_quadrature.py [--levels 3,4] [--repeat 5] [--p2]``;
+writes ``benchmarks/output/bench_quadrature.csv`` (``bench_quadrature_p2.csv``).
 """
 
 from __future__ import annotations
@@ -32,8 +37,8 @@ from vesifem.io.tables import median_time, write_csv
 
 OUT = Path(__file__).parent / "output"
 
-#: the option sets compared (name -> BemOptions fields): the shipped rules until 2026-12-18
-#: (near 1.5, far 4), the shipped ones since (near 1, far 3), and neighbours
+#: the option sets compared (name -> BemOptions fields): the shipped rules (near 1.5, far 4)
+#: and cheaper ones
 VARIANTS = {
     "near 1.5, far 4": dict(near_ratio=1.5, far_ratio=4.0),
     "near 1.0, far 4": dict(near_ratio=1.0, far_ratio=4.0),
@@ -77,9 +82,43 @@ def main(levels=(3, 4), repeat=5):
     return rows
 
 
+def p2_sphere():
+    """Max errors and orders of the P2 sphere solutions for every variant (no timing)."""
+    from vesifem.geometry.shapes import icosphere, to_order2
+
+    om, f = np.array([0.2, 1.0, -0.4]), np.array([0.3, -1.0, 0.5])
+    rows = []
+    for name, opts in VARIANTS.items():
+        h, rot, drag = [], [], []
+        for level in (1, 2, 3):
+            m = to_order2(icosphere(level), lambda p: p / np.linalg.norm(p, axis=1)[:, None])
+            x = np.asarray(m.points)
+            S = BemSurface.from_mesh(m).single_layer(x, options=BemOptions(**opts))
+            rot.append(np.abs(S.apply(3 * np.cross(om, x)) - np.cross(om, x)).max()
+                       / np.linalg.norm(om))
+            drag.append(np.abs(S.apply(np.tile(f, (m.n_points, 1))) - 2 * f / 3).max()
+                        / np.linalg.norm(2 * f / 3))
+            h.append(1 / np.sqrt(m.n_points))
+        lh = np.log(h)
+        rows.append(dict(variant=name, nodes=m.n_points, rotation_error=rot[-1],
+                         rotation_order=float(np.polyfit(lh, np.log(rot), 1)[0]),
+                         drag_error=drag[-1],
+                         drag_order=float(np.polyfit(lh, np.log(drag), 1)[0]),
+                         **{k: opts.get(k, getattr(BemOptions(), k)) for k in
+                            ("near_ratio", "far_ratio", "n_duffy")}))
+        print(rows[-1], flush=True)
+    OUT.mkdir(exist_ok=True)
+    write_csv(OUT / "bench_quadrature_p2.csv", rows)
+    return rows
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--levels", default="3,4")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--p2", action="store_true", help="the P2 sphere errors (no timing)")
     args = ap.parse_args()
-    main(tuple(int(x) for x in args.levels.split(",")), args.repeat)
+    if args.p2:
+        p2_sphere()
+    else:
+        main(tuple(int(x) for x in args.levels.split(",")), args.repeat)

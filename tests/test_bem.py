@@ -142,7 +142,7 @@ def test_matrix_and_apply_agree(rng):
 
 @pytest.mark.parametrize("order", [1, 2])
 def test_near_singular_off_surface_targets(order):
-    """"Near" is closer than BemOptions.near_ratio = 1 element diameter: those pairs are
+    """"Near" is closer than BemOptions.near_ratio = 1.5 element diameters: those pairs are
     subdivided adaptively. Off-surface velocities of a uniform density (exact: uniform inside,
     the translating-sphere field outside) keep the accuracy of the discretisation from half
     an element down to 1e-3 element sizes from the surface."""

@@ -13,8 +13,8 @@ diameter:
   until every leaf is farther than near_ratio times its own size from the singularity (or the
   depth reaches max_depth); the leaf rule on each leaf;
 * intermediate (near_ratio <= r < far_ratio): the precomputed ``mid`` rule;
-* far (r >= far_ratio): the precomputed ``far`` rule. About 90 % of the kernel evaluations
-  (2562 nodes) are these, so the loop evaluates them per chunk of ``FAR_CHUNK`` elements with the
+* far (r >= far_ratio): the precomputed ``far`` rule. 85 % of the kernel evaluations (2562
+  nodes) are these, so the loop evaluates them per chunk of ``FAR_CHUNK`` elements with the
   structure-of-arrays :func:`vesifem.bem.green.green_block` (SIMD) and then adds each far
   element's block; the other rules go element by element.
 

@@ -38,19 +38,15 @@ class WallContactError(ValueError):
 class BemOptions:
     """Quadrature choices (see :mod:`vesifem.bem.quadrature`).
 
-    ``near_ratio``: "near" means closer than 1 element diameter to the element's centre;
-    those pairs are integrated adaptively. Pairs beyond ``far_ratio`` (3) diameters use the
-    3-point rule, the rest the 7-point rule. tests/test_bem.py checks the resulting accuracy
-    against refined reference integrals for targets at 1e-3 to 10 element sizes.
+    ``near_ratio``: "near" means closer than 1.5 element diameters to the element's centre;
+    those pairs are integrated adaptively. Pairs beyond ``far_ratio`` diameters use the 3-point
+    rule, the
+    rest the 7-point rule. tests/test_bem.py checks the resulting accuracy against refined
+    reference integrals for targets at 1e-3 to 10 element sizes.
     """
 
-    # near 1 and far 3 (were 1.5 and 4): the operator's error against a refined reference
-    # grows by at most 1.4e-6, where it is 4e-6 to 1.8e-4 (the singular rule's, on the
-    # prolate), and the dense assembly takes 14 % / 27 % less time at 2562 nodes (oblate /
-    # prolate at the wall; 642 nodes: 4 % / 42 %; benchmarks/output/bench_quadrature.csv);
-    # the demo's t_tr moved by 7e-6 relative (4.7106216 -> 4.7106525)
-    far_ratio: float = 3.0
-    near_ratio: float = 1.0
+    far_ratio: float = 4.0
+    near_ratio: float = 1.5
     far_degree: int = 2
     mid_degree: int = 5
     leaf_degree: int = 5
