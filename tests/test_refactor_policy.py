@@ -10,7 +10,6 @@ on synthetic iteration counts against the best fixed cycle length found by enume
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,37 +184,45 @@ def test_the_sparse_lu_solves_the_near_field_system_as_lapack_does():
         sparse_lu(singular)(np.ones(2))
 
 
+_LEAK_PROBE = """
+import gc, os, numpy as np, scipy.sparse as sp
+from vesifem.linalg import sparse_lu
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+n = 150
+L1 = sp.diags([-1.0, 2.5, -1.0], [-1, 0, 1], shape=(n, n))
+A = (sp.kron(L1, sp.eye(n)) + sp.kron(sp.eye(n), L1)).tocsr()
+b = np.ones(A.shape[0])
+sparse_lu(A)(b)
+gc.collect()
+r0 = rss()
+live = [sparse_lu(A), sparse_lu(A)]
+two = rss() - r0
+del live
+gc.collect()
+r1 = rss()
+for _ in range(10):
+    sparse_lu(A)(b)
+    gc.collect()
+print(two, rss() - r1)
+"""
+
+
 def test_dropped_sparse_factorisations_free_their_memory():
     """A run refactorises its near-field preconditioner every few steps and drops the old
     solve: the factors must go with it. petsc4py >= 3.18 only queues a freed wrapper's PETSc
     object for destruction, and every dropped factorisation stayed in memory (a 2562-node
     sweep case grew 0.6 GB/min until its worker was killed). Reference: the resident memory
     that two live factorisations of a 22500-unknown 2D Laplacian take; ten factorisations
-    made and dropped one after another must take less than that."""
-    import gc
+    made and dropped one after another must take less than that. Measured in a fresh
+    interpreter: in a long one the allocator reuses pages freed by earlier tests, and two
+    live factorisations need not grow the resident memory at all."""
+    import subprocess
+    import sys
 
-    import scipy.sparse as sp
-
-    from vesifem.linalg import sparse_lu
-
-    def rss() -> int:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-    n = 150
-    L1 = sp.diags([-1.0, 2.5, -1.0], [-1, 0, 1], shape=(n, n))
-    A = (sp.kron(L1, sp.eye(n)) + sp.kron(sp.eye(n), L1)).tocsr()
-    b = np.ones(A.shape[0])
-    sparse_lu(A)(b)  # the solver's own set-up (libraries, first allocations)
-    gc.collect()
-    r0 = rss()
-    live = [sparse_lu(A), sparse_lu(A)]
-    two = rss() - r0
-    del live
-    gc.collect()
-    r1 = rss()
-    for _ in range(10):
-        sparse_lu(A)(b)
-        gc.collect()
+    out = subprocess.run([sys.executable, "-c", _LEAK_PROBE], capture_output=True, text=True,
+                         check=True, timeout=300)
+    two, growth = (int(x) for x in out.stdout.split())
     assert two > 0
-    assert rss() - r1 < two, (rss() - r1, two)
+    assert growth < two, (growth, two)
