@@ -283,6 +283,7 @@ def bands(level=4):
             err = ((f - fex) * n).sum(1) / 2  # L_h H - ΔsH
             r = (np.abs(X[:, 2]) / c if kind == "prolate"
                  else np.hypot(X[:, 0], X[:, 1]) / a)
+            total = velocity_error(op, X, f, fex)
             for lo, hi in itertools.pairwise(edges):
                 s = (r >= lo) & (r < hi)
                 g = fex.copy()
@@ -291,7 +292,7 @@ def bands(level=4):
                                  band_high=min(hi, 1.0), band_nodes=int(s.sum()),
                                  laplacian_error=rel(err[s], lap[s]),
                                  velocity=velocity_error(op, X, g, fex),
-                                 velocity_all=velocity_error(op, X, f, fex)))
+                                 velocity_all=total))
                 print(rows[-1], flush=True)
     OUT.mkdir(exist_ok=True)
     write_csv(OUT / "force_error_bands.csv", rows)
