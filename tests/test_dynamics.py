@@ -217,6 +217,21 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     _assert_same_run(full, resumed, tmp_path / "full", tmp_path / "cut", ("step", "beta"))
 
 
+def test_a_run_killed_before_its_summary_counts_its_time_up_to_its_checkpoint(tmp_path):
+    """A process killed without writing summary.json (SIGKILL, a dead Dask worker) leaves
+    only its checkpoint: the resumed run's wall_seconds_total counts the killed process up
+    to that checkpoint (it counted 0 for it before, undercounting the campaign's cost)."""
+    s = small_scene(time={"end": 0.12})
+    out = tmp_path / "killed"
+    run(s, out=out, progress=False, max_steps=6)
+    (out / "summary.json").unlink()  # killed: no summary
+    before = float(np.load(out / "checkpoint.npz")["wall_seconds"])
+    assert before > 0
+    resumed = run(s, out=out, resume=True, progress=False)
+    summ = resumed.summary
+    assert summ["wall_seconds_total"] == pytest.approx(before + summ["wall_seconds"])
+
+
 def test_checkpoints_keep_the_lagged_factorisation_and_resume_bitwise(tmp_path):
     """A checkpoint at every step no longer throws the lagged LU away (it stores the geometry
     each factorisation was built at; a resumed run rebuilds it): 12 steps with 12

@@ -84,6 +84,7 @@ class History:
     reference_area: float
     dt_next: float = float("nan")
     rejected: float = 0.0
+    wall_seconds: float = 0.0  # of the run, all its processes, when the checkpoint was written
 
 
 def save_checkpoint(path: Path, state: VesicleState, history: History,

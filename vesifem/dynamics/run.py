@@ -12,7 +12,8 @@
   uninterrupted run, also when the resumed scene only moves the end time;
 * ``summary.json`` (scene, versions, provenance, status, fault, transition time t_tr where β
   crosses 0, timings; ``wall_seconds`` of this process, ``wall_seconds_total`` of all the
-  processes of a resumed run), ``final.vtu`` (the last shape, readable as ``[shape] kind = "file"``)
+  processes of a resumed run, a process killed before its summary counted up to its last
+  checkpoint), ``final.vtu`` (the last shape, readable as ``[shape] kind = "file"``)
   and PNG plots.
 
 Faults (:mod:`vesifem.dynamics.monitor`) stop the run with a :class:`SimulationError` naming
@@ -279,7 +280,10 @@ class _Run:
             if tri is not None:  # edge flips had changed the connectivity
                 self.rebuild(tri, self.state)
             self.summary["resumed_from_step"] = self.state.step
-            self.earlier_seconds = _earlier_seconds(ckpt.with_name("summary.json"))
+            # a process killed after its last checkpoint wrote no summary: the checkpoint
+            # then holds the later total (what it ran after that checkpoint is lost)
+            self.earlier_seconds = max(_earlier_seconds(ckpt.with_name("summary.json")),
+                                       self.history.wall_seconds)
             logger.info("resuming at step %d (t = %g)", self.state.step,
                         self.state.t * plan.time_scale)
             self.plan = plan = schedule(scene, self.history.dt_next)
@@ -331,7 +335,7 @@ class _Run:
         corrections = Corrections(m.regularize * self.plan.time_scale,
                                   h.area0 if m.area_correction else None,
                                   h.volume0 if m.volume_correction else None,
-                                  m.length_equalisation)
+                                  m.length_equalisation, m.length_repulsion)
         self.stepper = Stepper(self.model, scene.time.integrator, corrections, monitor,
                                self.plan.time_scale, scene.time.trap_tol,
                                scene.time.trap_maxiter)
@@ -386,7 +390,9 @@ class _Run:
         ref = self.model.reference_area
         self.history = replace(self.history,
                                reference_area=ref if ref is not None else np.nan,
-                               dt_next=self.plan.dt_next, rejected=self.rejected)
+                               dt_next=self.plan.dt_next, rejected=self.rejected,
+                               wall_seconds=self.earlier_seconds
+                               + time.perf_counter() - self.t_start)
         snapshot = self.model.preconditioner_snapshot()
         save_checkpoint(self.out / "checkpoint.npz", self.state, self.history,
                         self.mesh.triangles if self.flips_changed() else None, snapshot)
