@@ -103,43 +103,58 @@ def test_conserved_measures_are_the_triangles_and_their_exact_gradients(name):
     assert (Vp - Vm) / (2 * eps) == pytest.approx(np.vdot(gV, d), rel=1e-8)
 
 
-def _edge_energy(X, edges, rest, eps):
-    """Σ_e [(1 - ε) ℓ²/2 + ε max(ℓ - L0, 0)²/2], the energy of the regularize docstring."""
+def _edge_energy(X, edges, rest, eps, rho):
+    """Σ_e [(1 - ε) ℓ²/2 + ε ψ(ℓ)], the energy of the regularize docstring: ψ the spring
+    (ℓ - L0)²/2 down to ℓ_c = L0/(1 + ρ), continued below with ψ' = -ρℓ (ρ = 0:
+    max(ℓ - L0, 0)²/2)."""
     ln = np.linalg.norm(X[edges[:, 1]] - X[edges[:, 0]], axis=1)
-    return float(((1 - eps) * ln**2 / 2 + eps * np.maximum(ln - rest, 0.0) ** 2 / 2).sum())
+    lc = rest / (1 + rho)
+    psi = np.where(ln >= lc, (ln - rest) ** 2 / 2, (lc - rest) ** 2 / 2 - rho * (ln**2 - lc**2) / 2)
+    return float(((1 - eps) * ln**2 / 2 + eps * psi).sum())
 
 
-def test_edge_weights_are_the_gradient_of_the_edge_energy(rng):
-    """w_e (X_j - X_i) summed over the edges at i is -∂E/∂X_i for the one-sided spring energy
-    (central differences, O(h²)); ε = 0 is the umbrella (every weight 1); weights in [0, 1]."""
+@pytest.mark.parametrize("rho", [0.0, 0.5, 1.0], ids=["one-sided", "half", "two-sided"])
+def test_edge_weights_are_the_gradient_of_the_edge_energy(rng, rho):
+    """w_e (X_j - X_i) summed over the edges at i is -∂E/∂X_i for the spring energy with
+    repulsion ρ (central differences, O(h²)), every branch of the spring exercised (rest
+    lengths chosen for it); ε = 0 is the umbrella (every weight 1); weights in
+    [1 - ε(1 + ρ), 1]."""
     m = ellipsoid_meshes([0.85, 0.85, 1.9], 2)
     X = np.asarray(m.points) + 0.01 * rng.normal(size=(m.n_points, 3))
     e = np.asarray(m.topology.edges)
-    rest, eps = equilateral_length(X, np.asarray(m.corners)), 0.9
     d = X[e[:, 1]] - X[e[:, 0]]
-    w = edge_weights(np.linalg.norm(d, axis=1), rest, eps)
-    assert w.min() >= 1 - eps and w.max() <= 1.0
-    assert 0 < (w > 1 - eps).sum() < w.size  # both branches of the spring are exercised
+    ln = np.linalg.norm(d, axis=1)
+    # a rest length with edges above L0 and, for ρ > 0, below L0/(1 + ρ) (the three branches)
+    eps = 0.9
+    rest = 0.9 * ln.max() if rho > 0 else float(np.median(ln))
+    assert (ln > rest).any() and (ln < rest / (1 + rho)).any()
+    w = edge_weights(ln, rest, eps, rho)
+    assert w.min() >= 1 - eps * (1 + rho) - 1e-15 and w.max() <= 1.0
+    assert np.isclose(w.min(), 1 - eps * (1 + rho))  # the repulsive branch's bound is reached
     force = np.zeros_like(X)
     np.add.at(force, e[:, 0], w[:, None] * d)
     np.add.at(force, e[:, 1], -w[:, None] * d)
     h = 1e-6
-    for i, k in ((0, 0), (7, 1), (100, 2)):
-        Xp, Xm = X.copy(), X.copy()
-        Xp[i, k] += h
-        Xm[i, k] -= h
-        grad = (_edge_energy(Xp, e, rest, eps) - _edge_energy(Xm, e, rest, eps)) / (2 * h)
-        assert -grad == pytest.approx(force[i, k], rel=1e-6, abs=1e-9)
+    grad = np.zeros_like(X)
+    for i in range(X.shape[0]):
+        for k in range(3):
+            Xp, Xm = X.copy(), X.copy()
+            Xp[i, k] += h
+            Xm[i, k] -= h
+            grad[i, k] = (_edge_energy(Xp, e, rest, eps, rho)
+                          - _edge_energy(Xm, e, rest, eps, rho)) / (2 * h)
+    assert np.abs(-grad - force).max() < 1e-6 * np.abs(force).max()
     assert np.array_equal(edge_weights(np.linalg.norm(d, axis=1), rest, 0.0), np.ones(e.shape[0]))
 
 
 @pytest.mark.parametrize("axes", [[0.85, 0.85, 1.9], [1.5, 0.45, 1.5]], ids=["prolate", "oblate"])
 def test_length_equalisation_lowers_the_edge_ratio_and_keeps_the_shape(axes):
     """The umbrella's own fixed point on a spheroid keeps long and short edges apart (on the
-    prolate the ratio grows from 3.0 to 4.7 in 400 passes); the one-sided spring (ε = 0.9)
-    settles at a lower edge-length ratio (2.8 on the prolate), with every angle above the
-    issue's 15° floor, and changes the shape by less than the discretisation error of the
-    next coarser mesh of the family."""
+    prolate the ratio grows from 3.0 to 4.7 in 400 passes); the one-sided spring (ε = 0.9,
+    ρ = 0) settles at a lower edge-length ratio (2.8 on the prolate) and the two-sided one
+    (ρ = 1) lower still (measured 2.1 prolate, 1.7 oblate, against 2.8 and 2.0), with every
+    angle above the issue's 15° floor, and both change the shape by less than the
+    discretisation error of the next coarser mesh of the family."""
     axes = np.asarray(axes)
     m = ellipsoid_meshes(axes, 3)
     P = np.asarray(m.points)
@@ -148,19 +163,21 @@ def test_length_equalisation_lowers_the_edge_ratio_and_keeps_the_shape(axes):
     m2 = ellipsoid_meshes(axes, 2)
     coarse = measures(np.asarray(m2.points), m2.triangles)
     disc = max(abs(coarse.area - exact.area), abs(coarse.volume - exact.volume))
-    U, R = P, P
+    U, R, S = P, P, P
     for _ in range(400):
         U = tangential_smoothing(m, U, 0.5)
         R = tangential_smoothing(m, R, 0.5, length_equalisation=0.9)
-    qu, qr = mesh_quality(U, corners), mesh_quality(R, corners)
-    assert qr[1] < qu[1], (qu, qr)
+        S = tangential_smoothing(m, S, 0.5, length_equalisation=0.9, length_repulsion=1.0)
+    qu, qr, qs = mesh_quality(U, corners), mesh_quality(R, corners), mesh_quality(S, corners)
+    assert qs[1] < qr[1] < qu[1], (qu, qr, qs)
     assert qr[1] < mesh_quality(P, corners)[1], qr
-    assert qr[0] >= 15.0, qr
-    good = measures(R, m.triangles)
-    assert abs(good.area - exact.area) < disc
-    assert abs(good.volume - exact.volume) < disc
-    r = np.sqrt(((R / axes) ** 2).sum(axis=1))
-    assert np.abs(r - 1).max() < 0.02
+    assert min(qr[0], qs[0]) >= 15.0, (qr, qs)
+    for Y in (R, S):
+        good = measures(Y, m.triangles)
+        assert abs(good.area - exact.area) < disc
+        assert abs(good.volume - exact.volume) < disc
+        r = np.sqrt(((Y / axes) ** 2).sum(axis=1))
+        assert np.abs(r - 1).max() < 0.02
 
 
 @pytest.mark.parametrize("value", [-0.1, 1.0])
@@ -170,3 +187,16 @@ def test_length_equalisation_out_of_range_is_refused(value):
 
     with pytest.raises(SceneError, match="length_equalisation"):
         Scene.from_dict({"model": {"operator": "fem-p1-lumped", "length_equalisation": value}})
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.5])
+def test_length_repulsion_out_of_range_is_refused(value):
+    """ρ > 1 would let weights fall below -1 (the β ≤ 1/2 bound assumes |w| ≤ 1)."""
+    from vesifem.dynamics.scene import Scene, SceneError
+
+    with pytest.raises(SceneError, match="length_repulsion"):
+        Scene.from_dict({"model": {"operator": "fem-p1-lumped", "length_repulsion": value}})
+    m = ellipsoid_meshes([1.0, 1.0, 1.0], 1)
+    with pytest.raises(ValueError, match="length repulsion"):
+        tangential_smoothing(m, np.asarray(m.points), 0.5, length_equalisation=0.5,
+                             length_repulsion=value)

@@ -253,7 +253,8 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     monitor = Monitor(scene.stop, False, op.mesh.triangles, area0, volume0,
                       face_normals(P, np.asarray(op.mesh.corners)), conserved_measure(op))
     ts = m.kappa / m.viscosity
-    corrections = Corrections(m.regularize * ts, area0, volume0, m.length_equalisation)
+    corrections = Corrections(m.regularize * ts, area0, volume0, m.length_equalisation,
+                              m.length_repulsion)
     stepper = Stepper(model, RELAX_METHOD, corrections, monitor, ts)
     nsteps = max(1, round(sh.relax_time / sh.relax_dt))
     if abs(nsteps * sh.relax_dt - sh.relax_time) > 1e-9 * sh.relax_time:

@@ -7,14 +7,24 @@
   order of its discretisation error (normal motion is removed to first order and corrected
   at second order; tests check area, volume and shape measures). The umbrella vector is the
   negative gradient of the edge energy Σ_e ℓ_e²/2 divided by the vertex degree; with
-  ``length_equalisation`` ε > 0 the energy is Σ_e [(1 - ε) ℓ_e²/2 + ε max(ℓ_e - L0, 0)²/2]
-  (:func:`edge_weights`), L0 the side of an equilateral triangle of the mean triangle
-  area: a one-sided spring that pulls edges longer than L0 in harder than the umbrella and
-  leaves the shorter ones to the (1 - ε) umbrella part. The umbrella alone has its own
-  fixed point on a spheroid, with edge-length ratios that grow (measured on the level-3
-  structured prolate 0.85 × 0.85 × 1.9: 3.0 → 4.7 in 400 passes of β = 0.5; ε = 0.9:
-  2.8). Every weight lies in [0, 1], so the stability bound of the umbrella (β ≤ 1/2 in
-  scenes) holds unchanged. Flat meshes only in scenes:
+  ``length_equalisation`` ε > 0 the energy is Σ_e [(1 - ε) ℓ_e²/2 + ε ψ(ℓ_e)]
+  (:func:`edge_weights`), L0 the side of an equilateral triangle of the mean triangle area
+  and ψ a spring of rest length L0 with ψ'(ℓ) = ℓ clip(1 - L0/ℓ, -ρ, 1), ρ =
+  ``length_repulsion``. ρ = 0 is a one-sided spring, ψ = max(ℓ - L0, 0)²/2, that pulls
+  edges longer than L0 in harder than the umbrella and leaves the shorter ones to the
+  (1 - ε) umbrella part; ρ > 0 also pushes edges shorter than L0 apart, as the spring
+  (ℓ - L0)²/2 down to ℓ = L0/(1 + ρ) and with the bounded force ρℓ below (ρ = 1: the
+  spring down to L0/2). In tank-treading the shortest edges join the valence-5 and -6
+  vertices that edge flips create, in no particular region of the shape (measured), and
+  it is the push that lengthens them which the umbrella and the one-sided spring lack.
+  The umbrella alone has its own fixed point on a spheroid, with edge-length ratios that
+  grow (measured on the level-3 structured prolate 0.85 × 0.85 × 1.9: 3.0 → 4.7 in 400
+  passes of β = 0.5; ε = 0.9, ρ = 0: 2.8). Every weight lies in [1 - ε(1 + ρ), 1] ⊂
+  [-1, 1]: for frozen weights a pass is X <- (I - β D⁻¹L_w) X with the eigenvalues of
+  D⁻¹L_w in [-2, 2] (Gershgorin), so with the umbrella's bound β ≤ 1/2 in scenes the
+  smoothing modes (eigenvalues ≥ 0) are damped as by the umbrella, and the growing ones
+  (< 0, which exist only for ρ > 0) are compressed edges being lengthened, each until its
+  weight changes sign at ℓ = εL0 (the energy is bounded below). Flat meshes only in scenes:
   on 6-node meshes the vertices move at the accuracy of the vertex mesh, which would spoil the
   P2 geometry (measured), so scenes refuse it for fem-p2.
 * :func:`restore_area_volume` restores the total area and/or the enclosed volume exactly (to
@@ -53,20 +63,24 @@ def vertex_normals(P: np.ndarray, triangles: np.ndarray, n_points: int) -> np.nd
     return vn
 
 
-def edge_weights(lengths: np.ndarray, rest_length: float,
-                 length_equalisation: float) -> np.ndarray:
-    """(E,) weights w_e = (1 - ε) + ε max(0, 1 - L0/ℓ_e) in [0, 1]: w_e (X_j - X_i) is the
-    negative gradient at X_i of the edge energy of the module docstring.
+def edge_weights(lengths: np.ndarray, rest_length: float, length_equalisation: float,
+                 length_repulsion: float = 0.0) -> np.ndarray:
+    """(E,) weights w_e = (1 - ε) + ε clip(1 - L0/ℓ_e, -ρ, 1) in [1 - ε(1 + ρ), 1]:
+    w_e (X_j - X_i) is the negative gradient at X_i of the edge energy of the module
+    docstring.
 
     Args:
         lengths: (E,) edge lengths ℓ_e > 0.
-        rest_length: L0, the length above which the one-sided spring pulls.
+        rest_length: L0, the spring's rest length.
         length_equalisation: ε in [0, 1); 0 gives the umbrella (every weight 1).
+        length_repulsion: ρ in [0, 1]; 0: the one-sided spring (pulls only), 1: the
+            two-sided spring down to ℓ = L0/2.
     """
     eps = float(length_equalisation)
     if eps == 0.0:
         return np.ones_like(lengths)
-    return (1.0 - eps) + eps * np.clip(1.0 - rest_length / lengths, 0.0, 1.0)
+    return (1.0 - eps) + eps * np.clip(1.0 - rest_length / lengths, -float(length_repulsion),
+                                       1.0)
 
 
 def equilateral_length(points: np.ndarray, corners: np.ndarray) -> float:
@@ -78,7 +92,8 @@ def equilateral_length(points: np.ndarray, corners: np.ndarray) -> float:
 
 def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
                          surface: np.ndarray | None = None,
-                         length_equalisation: float = 0.0) -> np.ndarray:
+                         length_equalisation: float = 0.0,
+                         length_repulsion: float = 0.0) -> np.ndarray:
     """One tangential smoothing pass (see the module docstring).
 
     Each vertex moves by β t_i, t_i the tangential part of its weighted umbrella vector
@@ -96,12 +111,16 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
         beta: relaxation fraction in (0, 1].
         surface: (N, 3) surface positions used for the normals (Loop: the limit points);
             defaults to X.
-        length_equalisation: ε in [0, 1), the weight of the one-sided spring (0: umbrella).
+        length_equalisation: ε in [0, 1), the weight of the spring (0: umbrella).
+        length_repulsion: ρ in [0, 1], how far the spring pushes short edges apart (0:
+            one-sided; :func:`edge_weights`).
     """
     if not 0.0 < beta <= 1.0:
         raise ValueError(f"smoothing fraction must lie in (0, 1], got {beta}")
     if not 0.0 <= length_equalisation < 1.0:
         raise ValueError(f"length equalisation must lie in [0, 1), got {length_equalisation}")
+    if not 0.0 <= length_repulsion <= 1.0:
+        raise ValueError(f"length repulsion must lie in [0, 1], got {length_repulsion}")
     X = np.asarray(X, dtype=np.float64)
     S = X if surface is None else np.asarray(surface, dtype=np.float64)
     corners = np.asarray(mesh.corners)
@@ -110,7 +129,7 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     d = X[e[:, 1]] - X[e[:, 0]]
     el2 = (d**2).sum(axis=1)
     w = edge_weights(np.sqrt(el2), equilateral_length(X, corners) if length_equalisation
-                     else 1.0, length_equalisation)
+                     else 1.0, length_equalisation, length_repulsion)
     a = np.zeros((n, 3))  # Σ_j (X_j - X_i): the umbrella, for the curvature
     u = np.zeros((n, 3))  # Σ_j w_ij (X_j - X_i): the move
     cnt = np.zeros(n)

@@ -21,9 +21,12 @@ Example (demos/scenes/wall_shear.toml)::
     volume_constraint = false  # or: the volume as a constraint of the solve (a pressure)
     regularize = 2.0         # tangential mesh smoothing rate (per reported time unit), 0 = off;
                              # regularize × dt (the fraction moved per step) must be <= 0.5
-    length_equalisation = 0.0  # in [0, 1): weight of the one-sided spring that pulls edges
-                             # longer than the mean triangle's side in (0 = umbrella alone;
+    length_equalisation = 0.0  # in [0, 1): weight of the spring that pulls edges toward
+                             # the mean triangle's side (0 = umbrella alone;
                              # vesifem.dynamics.regularize)
+    length_repulsion = 1.0   # in [0, 1]: how far that spring pushes short edges apart
+                             # (0 = one-sided: pulls long edges in only; 1 = two-sided down
+                             # to half the rest length)
     flip_angle = 20.0        # after an accepted step whose smallest triangle angle (degrees)
                              # is below this, flip the non-Delaunay edges (P1 operators;
                              # vesifem.geometry.flips), 0 = off
@@ -123,6 +126,7 @@ class ModelSpec:
     volume_constraint: bool = False
     regularize: float = 0.0
     length_equalisation: float = 0.0
+    length_repulsion: float = 1.0
     flip_angle: float = 0.0
 
 
@@ -272,6 +276,8 @@ class Scene:
             raise SceneError("[model] area_relaxation and regularize must be >= 0")
         if not 0.0 <= m.length_equalisation < 1.0:
             raise SceneError("[model] length_equalisation must lie in [0, 1)")
+        if not 0.0 <= m.length_repulsion <= 1.0:
+            raise SceneError("[model] length_repulsion must lie in [0, 1]")
         if not 0.0 <= m.flip_angle < 60.0:
             raise SceneError("[model] flip_angle must lie in [0, 60) degrees (0 = off)")
         if m.flip_angle > 0 and not operator_traits(m.operator).edge_flips:

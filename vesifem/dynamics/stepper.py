@@ -37,6 +37,7 @@ class Corrections:
             fraction β = smoothing × dt of the umbrella vector (0: off).
         length_equalisation: ε of :func:`~vesifem.dynamics.regularize.tangential_smoothing`
             (0: the umbrella alone).
+        length_repulsion: its ρ (0: the one-sided spring).
         area0: the total area to restore (None: off).
         volume0: the volume to restore (None: off); both those of the operator
             (:meth:`~vesifem.operators.SurfaceOperator.conserved_measures`), by
@@ -47,6 +48,7 @@ class Corrections:
     area0: float | None = None
     volume0: float | None = None
     length_equalisation: float = 0.0
+    length_repulsion: float = 0.0
 
     @property
     def active(self) -> bool:
@@ -82,7 +84,8 @@ class Stepper:
         op = self.op
         if c.smoothing > 0:
             X = tangential_smoothing(op.mesh, X, c.smoothing * dt, surface=op.surface_points(X),
-                                     length_equalisation=c.length_equalisation)
+                                     length_equalisation=c.length_equalisation,
+                                     length_repulsion=c.length_repulsion)
         if c.area0 is not None or c.volume0 is not None:
             X = restore_area_volume(X, op.conserved_measures, c.area0, c.volume0)
         return X
