@@ -7,7 +7,6 @@ import pytest
 from vesifem.analysis.bending import ellipsoid_meshes
 from vesifem.dynamics.regularize import (
     edge_weights,
-    equilateral_length,
     project_area_volume,
     tangential_smoothing,
     vertex_normals,

@@ -139,14 +139,17 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
     assert abs(tts["loop", 3] - tts["fem-p1-lumped", 3]) <= bound, tts
 
 
-def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0):
+def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
+                   regularize=2.0):
+    """The prolate v = 0.635 tank-treading scene (``dt_max`` 0.25, lowered to the
+    smoothing's limit 0.5/regularize; benchmarks/bench_mesh_quality.py runs the same)."""
     return scene(shape={"kind": "prolate", "level": level, "relax_time": 0.2,
                         "relax_dt": 0.02},
                  model={"wall": wall, "height": 1.1, "ca": ca, "flip_angle": flip_angle,
-                        "volume_constraint": True,
+                        "volume_constraint": True, "regularize": regularize,
                         "length_equalisation": length_equalisation},
                  time={"integrator": "semi-implicit-2", "adaptive": True, "tol": 1e-3,
-                       "dt": 0.05, "dt_max": 0.25, "end": end},
+                       "dt": 0.05, "dt_max": min(0.25, 0.5 / regularize), "end": end},
                  output={"every": 0.5, "checkpoint_every": 2.0})
 
 
@@ -154,38 +157,44 @@ def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0):
 @pytest.mark.parametrize("ca", [0.7, 2.0, 10.0])
 def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     """Mesh quality over γ̇t = 40 of tank-treading (v = 0.635 prolate, 642 nodes,
-    fem-p1-lumped, regularize = 2, length_equalisation = 0.7, flip_angle = 20): the issue's
-    smallest-angle bound, >= 15° at every row, area and volume kept. Without flips the same
-    set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
+    fem-p1-lumped, flip_angle = 20, the two-sided length-equalising spring
+    length_equalisation = 0.7, length_repulsion = 1, regularize = 3): the issue's targets,
+    smallest angle >= 15° and largest edge ratio <= 5 at every row, area and volume kept.
+    Without flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
 
-    Known defect, asserted as a bound to improve: the issue's edge-ratio target is 5. With
-    the umbrella alone (length_equalisation = 0) the largest ratio was 8.04 (Ca = 2, free
-    space, reached by γ̇t 13); the bound is that reference: the length-equalising smoothing
-    must stay below it. Measured with 0.7 (2026-12-17, the test's own set-up; smallest
-    angle / largest ratio): Ca = 2 free space 17.5° / 5.68, Ca = 2 wall 18.8° / 5.83,
-    Ca = 10 free space 16.3° / 5.70, Ca = 0.7 wall 17.5° / 5.76, Ca = 0.7 free space
-    18.6° / 6.77 (median row 4.3, 14 % of the rows above 5), Ca = 10 wall 16.0° / 5.81."""
-    res = run(_tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7), out=tmp_path,
-              progress=False)
+    Measured (2026-12-18, benchmarks/bench_mesh_quality.py, the same scenes; smallest angle
+    / largest ratio): Ca = 0.7 wall 20.1° / 4.02, free space 20.1° / 3.66; Ca = 2 wall
+    20.3° / 4.10, free space 19.7° / 4.07; Ca = 10 wall 20.0° / 4.96, free space 20.0° / 4.58.
+    At Ca = 2 and 10 the largest ratio is a transient at γ̇t 3.5-4.5 (after γ̇t 10 at most
+    4.12); the margin is small at Ca = 10 near the wall. Before, with the one-sided spring
+    (length_repulsion = 0, regularize = 2): 16.0-18.8° / 5.68-6.77; the umbrella alone:
+    8.04 (Ca = 2 free)."""
+    sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0)
+    res = run(sc, out=tmp_path, progress=False)
     d = res.diagnostics
     assert res.summary["status"] == "completed"
     assert d["min_angle_deg"].min() >= 15.0, d["min_angle_deg"].min()
-    assert d["edge_ratio"].max() < 8.04, d["edge_ratio"].max()  # target 5: issue 12
+    assert d["edge_ratio"].max() <= 5.0, d["edge_ratio"].max()
     assert np.abs(d["reduced_volume"] - d["reduced_volume"][0]).max() < 1e-3
 
 
 def test_flips_change_the_shape_less_than_the_discretisation_error(tmp_path):
     """Free space, Ca = 2, γ̇t = 10 of tank-treading: β and θ with and without flips at 642
     nodes differ by less than the 642-node discretisation error, estimated from the 162- and
-    642-node runs as |x_162 - x_642| / 3 (second order in h). Measured (fixed steps 0.05,
-    γ̇t = 10): β 0.3683 / 0.3699, θ 0.2073 / 0.2055 with / without flips; at 162 nodes
-    β ≈ 0.34."""
+    642-node runs as |x_162 - x_642| / 3 (second order in h); so do flips together with the
+    long tank-treading test's smoothing (two-sided spring ε = 0.7, ρ = 1, regularize = 3).
+    Measured (fixed steps 0.05, γ̇t = 10): β 0.3683 / 0.3699, θ 0.2073 / 0.2055 with /
+    without flips; at 162 nodes β ≈ 0.34."""
     out = {}
-    for name, level, flips in (("coarse", 2, 0.0), ("fine", 3, 0.0), ("flipped", 3, 20.0)):
-        d = run(_tank_treading(level, 2.0, False, flips, 10.0), out=tmp_path / name,
-                progress=False).diagnostics
+    for name, level, flips, eps, rate in (("coarse", 2, 0.0, 0.0, 2.0),
+                                          ("fine", 3, 0.0, 0.0, 2.0),
+                                          ("flipped", 3, 20.0, 0.0, 2.0),
+                                          ("equalised", 3, 20.0, 0.7, 3.0)):
+        d = run(_tank_treading(level, 2.0, False, flips, 10.0, length_equalisation=eps,
+                               regularize=rate), out=tmp_path / name, progress=False).diagnostics
         late = d["t"] >= 8.0
         out[name] = (d["beta"][late].mean(), d["theta"][late].mean())
     for k in range(2):
         err = abs(out["coarse"][k] - out["fine"][k]) / 3
-        assert abs(out["flipped"][k] - out["fine"][k]) <= err, out
+        for name in ("flipped", "equalised"):
+            assert abs(out[name][k] - out["fine"][k]) <= err, out

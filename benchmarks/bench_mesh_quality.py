@@ -1,0 +1,112 @@
+"""Mesh quality over long tank-treading runs, per smoothing spring (not a test).
+
+The long tank-treading set-up of ``tests/test_validation_slow.py`` (prolate v = 0.635,
+642 nodes, fem-p1-lumped, ``regularize = 2``, edge flips below 20°, adaptive SBDF2 with
+tol 1e-3, γ̇t = 40) at Ca = 0.7, 2 and 10, near the wall (h0 = 1.1) and in free space, for
+each length-equalising spring (ε = ``length_equalisation``, ρ = ``length_repulsion``;
+:mod:`vesifem.dynamics.regularize`). Each case is an ordinary run directory under
+``--runs`` (resumed if interrupted, read back if finished), so the table can be rebuilt
+without rerunning.
+
+Writes benchmarks/output/mesh_quality.csv: per case the smallest angle and the largest
+edge ratio over the rows (every 0.5 γ̇t), the median ratio, the fraction of rows with a
+ratio above 5 (the issue's target), the area and reduced-volume drift, the last β and θ,
+the edge flips and the run's seconds.
+
+Run: ``.venv/bin/python benchmarks/bench_mesh_quality.py [--runs runs/mesh-quality]
+[--springs 0.7:1:3 0.7:1:2] [--ca 0.7 2 10] [--walls wall free] [--end 40]``
+(the table holds the cases of that call; a last call with every case reads the finished ones
+back).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).parent / "output"
+
+
+def scene_dict(ca: float, wall: bool, eps: float, rho: float, end: float,
+               regularize: float = 2.0) -> dict:
+    """The slow test's tank-treading scene with the spring (ε, ρ) and the smoothing rate
+    ``regularize`` (``dt_max`` 0.25, lowered to the smoothing's limit 0.5/regularize)."""
+    return {"shape": {"kind": "prolate", "reduced_volume": 0.635, "level": 3,
+                      "relax_time": 0.2, "relax_dt": 0.02},
+            "model": {"operator": "fem-p1-lumped", "wall": wall, "height": 1.1, "ca": ca,
+                      "area_relaxation": 10.0, "volume_correction": True,
+                      "area_correction": True, "volume_constraint": True,
+                      "regularize": regularize,
+                      "flip_angle": 20.0, "length_equalisation": eps,
+                      "length_repulsion": rho},
+            "time": {"integrator": "semi-implicit-2", "adaptive": True, "tol": 1e-3,
+                     "dt": 0.05, "dt_max": min(0.25, 0.5 / regularize), "end": end},
+            "output": {"every": 0.5, "checkpoint_every": 2.0, "plots": False, "vtu": False}}
+
+
+def case_name(ca: float, wall: bool, eps: float, rho: float, regularize: float) -> str:
+    return f"ca{ca:g}-{'wall' if wall else 'free'}-eps{eps:g}-rho{rho:g}-reg{regularize:g}"
+
+
+def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: float,
+             regularize: float) -> dict:
+    """Run, resume or read back one case; its row of the table."""
+    from vesifem.dynamics.outputs import read_diagnostics
+    from vesifem.dynamics.run import run
+    from vesifem.dynamics.scene import Scene
+
+    out = runs / case_name(ca, wall, eps, rho, regularize)
+    summary = out / "summary.json"
+    done = summary.exists() and json.loads(summary.read_text()).get("status") == "completed"
+    if not done:
+        scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize), name=out.name)
+        run(scene, out=out, resume=(out / "checkpoint.npz").exists(), progress=False)
+    s = json.loads(summary.read_text())
+    d = read_diagnostics(out / "diagnostics.csv")
+    ratio = d["edge_ratio"]
+    return dict(ca=ca, wall=wall, length_equalisation=eps, length_repulsion=rho,
+                regularize=regularize,
+                status=s["status"], t_final=float(d["t"][-1]),
+                min_angle_deg=float(d["min_angle_deg"].min()),
+                max_edge_ratio=float(ratio.max()), median_edge_ratio=float(np.median(ratio)),
+                rows_above_5=float((ratio > 5).mean()),
+                area_drift=float(np.abs(d["area_drift"]).max()),
+                reduced_volume_drift=float(np.abs(d["reduced_volume"]
+                                                  - d["reduced_volume"][0]).max()),
+                beta=float(d["beta"][-1]), theta=float(d["theta"][-1]),
+                edge_flips=s.get("edge_flips"),
+                seconds=s.get("wall_seconds_total", s.get("wall_seconds")))
+
+
+def main(runs: Path, springs: list[str], cas: list[float], end: float,
+         walls: list[bool]) -> None:
+    rows = []
+    for spec in springs:
+        eps, rho, regularize = (float(x) for x in spec.split(":"))
+        for ca in cas:
+            for wall in walls:
+                row = run_case(runs, ca, wall, eps, rho, end, regularize)
+                print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                for k, v in row.items()), flush=True)
+                rows.append(row)
+    OUT.mkdir(exist_ok=True)
+    with open(OUT / "mesh_quality.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, default=Path("runs/mesh-quality"))
+    ap.add_argument("--springs", nargs="+", default=["0.7:1:3"],
+                    help="ε:ρ:rate triples (length_equalisation:length_repulsion:regularize)")
+    ap.add_argument("--ca", nargs="+", type=float, default=[0.7, 2.0, 10.0])
+    ap.add_argument("--end", type=float, default=40.0)
+    ap.add_argument("--walls", nargs="+", choices=["wall", "free"], default=["wall", "free"])
+    a = ap.parse_args()
+    main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls])
