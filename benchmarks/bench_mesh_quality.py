@@ -1,9 +1,9 @@
 """Mesh quality over long tank-treading runs, per smoothing spring (not a test).
 
 The long tank-treading set-up of ``tests/test_validation_slow.py`` (prolate v = 0.635,
-642 nodes, fem-p1-lumped, ``regularize = 2``, edge flips below 20°, adaptive SBDF2 with
-tol 1e-3, γ̇t = 40) at Ca = 0.7, 2 and 10, near the wall (h0 = 1.1) and in free space, for
-each length-equalising spring (ε = ``length_equalisation``, ρ = ``length_repulsion``;
+642 nodes, fem-p1-lumped, edge flips below 20°, adaptive SBDF2 with tol 1e-3, γ̇t = 40)
+at Ca = 0.7, 2 and 10, near the wall (h0 = 1.1) and in free space, for each smoothing
+(ε = ``length_equalisation``, ρ = ``length_repulsion``, the rate ``regularize``;
 :mod:`vesifem.dynamics.regularize`). Each case is an ordinary run directory under
 ``--runs`` (resumed if interrupted, read back if finished), so the table can be rebuilt
 without rerunning.
