@@ -20,9 +20,11 @@ Writes benchmarks/output/bench_backends_apply.csv, bench_backends_steps.csv and
 bench_backends_throughput.csv.
 
 Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
-[--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]``
+[--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]
+[--near-ratios element 1.5] [--steps-out NAME.csv]``
 (``--compare-levels``: step cases also run with each preconditioner forced, the dense LU
-and the sparse near-field LU, to place ``DENSE_LU_MAX``).
+and the sparse near-field LU, to place ``DENSE_LU_MAX``; ``--near-ratios``: each step case
+with each adaptive-quadrature radius, ``element`` being the element's default).
 """
 
 from __future__ import annotations
@@ -89,7 +91,8 @@ def apply_case(level: int, backend: str) -> dict:
     return row
 
 
-def step_case(level: int, steps: int, preconditioner: str = "auto") -> dict:
+def step_case(level: int, steps: int, preconditioner: str = "auto",
+              near_ratio: str = "element") -> dict:
     from vesifem.bem import BemOptions
     from vesifem.dynamics.model import DENSE_LU_MAX, VesicleModel
     from vesifem.operators import make_operator
@@ -98,7 +101,8 @@ def step_case(level: int, steps: int, preconditioner: str = "auto") -> dict:
     mesh, P = _shape(level)
     op = make_operator("fem-p1-lumped", mesh)
     model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
-                         volume_constraint=True, bem_options=BemOptions(backend="auto"),
+                         volume_constraint=True,
+                         bem_options=BemOptions(backend="auto", near_ratio=_ratio(near_ratio)),
                          dense_lu_max={"auto": DENSE_LU_MAX, "near": 0,
                                        "dense": 10**9}[preconditioner])
     X = P.copy()
@@ -115,7 +119,8 @@ def step_case(level: int, steps: int, preconditioner: str = "auto") -> dict:
 
     dense_lu = P.shape[0] <= model.dense_lu_max  # (where the backend stores G)
     return dict(nodes=P.shape[0], backend=resolve_backend(P.shape[0], model.bem_options),
-                preconditioner="dense LU" if dense_lu else "near-field LU", steps=steps,
+                preconditioner="dense LU" if dense_lu else "near-field LU",
+                near_ratio=near_ratio, steps=steps,
                 s_per_step=total / steps, bem_s=float(np.median(bem)),
                 solve_s=float(np.median(tension)), gmres_median=float(np.median(its)),
                 gmres_max=int(max(its)), factorisations=model.preconditioner.factorisations,
@@ -203,7 +208,13 @@ def _sub(args: list[str], single_thread: bool = False) -> dict | None:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def main(levels, steps, step_levels, tables, compare_levels):
+def _ratio(near_ratio: str) -> float | None:
+    """``--near-ratios`` value -> BemOptions.near_ratio ("element": the element's own)."""
+    return None if near_ratio == "element" else float(near_ratio)
+
+
+def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("element",),
+         steps_out="bench_backends_steps.csv"):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
@@ -226,11 +237,12 @@ def main(levels, steps, step_levels, tables, compare_levels):
     runs = [(lv, "auto") for lv in step_levels] + \
         [(lv, pre) for lv in compare_levels for pre in ("dense", "near")]
     for level, pre in runs if "steps" in tables else []:
-        row = _sub(["--step", str(level), str(steps), pre], single_thread=True)
-        if row:
-            step_rows.append(row)
-            print(json.dumps(row))
-            write_csv(OUT / "bench_backends_steps.csv", step_rows)
+        for ratio in near_ratios:
+            row = _sub(["--step", str(level), str(steps), pre, ratio], single_thread=True)
+            if row:
+                step_rows.append(row)
+                print(json.dumps(row))
+                write_csv(OUT / steps_out, step_rows)
     if "throughput" not in tables:
         return
     tp = _sub(["--throughput"], single_thread=True)
@@ -244,7 +256,8 @@ if __name__ == "__main__":
     elif len(sys.argv) > 1 and sys.argv[1] == "--throughput":
         print(json.dumps(throughput()))
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
-        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])))
+        print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
+                                   sys.argv[5])))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
@@ -255,5 +268,11 @@ if __name__ == "__main__":
                         "dense LU, the near-field LU)")
         ap.add_argument("--tables", nargs="+", default=["apply", "steps", "throughput"],
                         choices=["apply", "steps", "throughput"])
+        ap.add_argument("--near-ratios", nargs="+", default=["element"],
+                        help="step cases run with each adaptive-quadrature radius "
+                        "(BemOptions.near_ratio; 'element': the element's own default)")
+        ap.add_argument("--steps-out", default="bench_backends_steps.csv",
+                        help="file name of the steps table in benchmarks/output")
         a = ap.parse_args()
-        main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels)
+        main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels,
+             a.near_ratios, a.steps_out)

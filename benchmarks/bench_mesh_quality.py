@@ -11,10 +11,13 @@ without rerunning.
 Writes benchmarks/output/mesh_quality.csv: per case the smallest angle and the largest
 edge ratio over the rows (every 0.5 γ̇t), the median ratio, the fraction of rows with a
 ratio above 5 (the issue's target), the area and reduced-volume drift, the last β and θ,
-the edge flips and the run's seconds.
+the edge flips, the GMRES iterations per output row (median, largest), the seconds of the
+single-layer assembly and of the saddle solve (``timings_seconds``: bem, tension) and the
+run's seconds.
 
 Run: ``.venv/bin/python benchmarks/bench_mesh_quality.py [--runs runs/mesh-quality]
-[--springs 0.7:1:3 0.7:1:2] [--ca 0.7 2 10] [--walls wall free] [--end 40]``
+[--springs 0.7:1:3 0.7:1:2] [--ca 0.7 2 10] [--walls wall free] [--end 40]
+[--operators fem-p1-lumped fem-p1]``
 (the table holds the cases of that call; a last call with every case reads the finished ones
 back).
 """
@@ -32,12 +35,13 @@ OUT = Path(__file__).parent / "output"
 
 
 def scene_dict(ca: float, wall: bool, eps: float, rho: float, end: float,
-               regularize: float = 2.0) -> dict:
+               regularize: float = 2.0, operator: str = "fem-p1-lumped") -> dict:
     """The slow test's tank-treading scene with the spring (ε, ρ) and the smoothing rate
-    ``regularize`` (``dt_max`` 0.25, lowered to the smoothing's limit 0.5/regularize)."""
+    ``regularize`` (``dt_max`` 0.25, lowered to the smoothing's limit 0.5/regularize), on the
+    bending ``operator`` (the slow test's is fem-p1-lumped)."""
     return {"shape": {"kind": "prolate", "reduced_volume": 0.635, "level": 3,
                       "relax_time": 0.2, "relax_dt": 0.02},
-            "model": {"operator": "fem-p1-lumped", "wall": wall, "height": 1.1, "ca": ca,
+            "model": {"operator": operator, "wall": wall, "height": 1.1, "ca": ca,
                       "area_relaxation": 10.0, "volume_correction": True,
                       "area_correction": True, "volume_constraint": True,
                       "regularize": regularize,
@@ -48,27 +52,30 @@ def scene_dict(ca: float, wall: bool, eps: float, rho: float, end: float,
             "output": {"every": 0.5, "checkpoint_every": 2.0, "plots": False, "vtu": False}}
 
 
-def case_name(ca: float, wall: bool, eps: float, rho: float, regularize: float) -> str:
-    return f"ca{ca:g}-{'wall' if wall else 'free'}-eps{eps:g}-rho{rho:g}-reg{regularize:g}"
+def case_name(ca: float, wall: bool, eps: float, rho: float, regularize: float,
+              operator: str) -> str:
+    return (f"{operator}-ca{ca:g}-{'wall' if wall else 'free'}-eps{eps:g}-rho{rho:g}"
+            f"-reg{regularize:g}")
 
 
 def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: float,
-             regularize: float) -> dict:
+             regularize: float, operator: str = "fem-p1-lumped") -> dict:
     """Run, resume or read back one case; its row of the table."""
     from vesifem.dynamics.outputs import read_diagnostics
     from vesifem.dynamics.run import run
     from vesifem.dynamics.scene import Scene
 
-    out = runs / case_name(ca, wall, eps, rho, regularize)
+    out = runs / case_name(ca, wall, eps, rho, regularize, operator)
     summary = out / "summary.json"
     done = summary.exists() and json.loads(summary.read_text()).get("status") == "completed"
     if not done:
-        scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize), name=out.name)
+        scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize, operator),
+                                name=out.name)
         run(scene, out=out, resume=(out / "checkpoint.npz").exists(), progress=False)
     s = json.loads(summary.read_text())
     d = read_diagnostics(out / "diagnostics.csv")
     ratio = d["edge_ratio"]
-    return dict(ca=ca, wall=wall, length_equalisation=eps, length_repulsion=rho,
+    return dict(operator=operator, ca=ca, wall=wall, length_equalisation=eps, length_repulsion=rho,
                 regularize=regularize,
                 status=s["status"], t_final=float(d["t"][-1]),
                 min_angle_deg=float(d["min_angle_deg"].min()),
@@ -79,20 +86,25 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
                                                   - d["reduced_volume"][0]).max()),
                 beta=float(d["beta"][-1]), theta=float(d["theta"][-1]),
                 edge_flips=s.get("edge_flips"),
+                gmres_median=float(np.median(d["gmres_iterations"])),
+                gmres_max=int(d["gmres_iterations"].max()),
+                bem_seconds=s.get("timings_seconds", {}).get("bem"),
+                tension_seconds=s.get("timings_seconds", {}).get("tension"),
                 seconds=s.get("wall_seconds_total", s.get("wall_seconds")))
 
 
 def main(runs: Path, springs: list[str], cas: list[float], end: float,
-         walls: list[bool]) -> None:
+         walls: list[bool], operators: list[str] = ("fem-p1-lumped",)) -> None:
     rows = []
-    for spec in springs:
-        eps, rho, regularize = (float(x) for x in spec.split(":"))
-        for ca in cas:
-            for wall in walls:
-                row = run_case(runs, ca, wall, eps, rho, end, regularize)
-                print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                for k, v in row.items()), flush=True)
-                rows.append(row)
+    for operator in operators:
+        for spec in springs:
+            eps, rho, regularize = (float(x) for x in spec.split(":"))
+            for ca in cas:
+                for wall in walls:
+                    row = run_case(runs, ca, wall, eps, rho, end, regularize, operator)
+                    print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                    for k, v in row.items()), flush=True)
+                    rows.append(row)
     OUT.mkdir(exist_ok=True)
     with open(OUT / "mesh_quality.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
@@ -108,5 +120,7 @@ if __name__ == "__main__":
     ap.add_argument("--ca", nargs="+", type=float, default=[0.7, 2.0, 10.0])
     ap.add_argument("--end", type=float, default=40.0)
     ap.add_argument("--walls", nargs="+", choices=["wall", "free"], default=["wall", "free"])
+    ap.add_argument("--operators", nargs="+", default=["fem-p1-lumped"],
+                    help="bending operators (those that take edge flips and smoothing)")
     a = ap.parse_args()
-    main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls])
+    main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls], a.operators)

@@ -37,7 +37,8 @@ from vesifem.io.tables import median_time, write_csv
 
 OUT = Path(__file__).parent / "output"
 
-#: the option sets compared (name -> BemOptions fields): the shipped rules (near 1.5, far 4)
+#: the option sets compared (name -> BemOptions fields): the rules shipped for curved elements
+#: (near 1.5, far 4), for flat P1 triangles (near 1.0, far 4: BemSurface.near_ratio)
 #: and cheaper ones
 VARIANTS = {
     "near 1.5, far 4": dict(near_ratio=1.5, far_ratio=4.0),

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import fit_order
 
-from vesifem.bem import WallContactError, single_layer
+from vesifem.bem import BemOptions, WallContactError, single_layer
 from vesifem.bem.green import BLAKE, OSEEN, blake, evaluate, green_block, oseen
 from vesifem.fem import FemSurface
 from vesifem.geometry import icosphere, to_order2
@@ -142,8 +142,9 @@ def test_matrix_and_apply_agree(rng):
 
 @pytest.mark.parametrize("order", [1, 2])
 def test_near_singular_off_surface_targets(order):
-    """"Near" is closer than BemOptions.near_ratio = 1.5 element diameters: those pairs are
-    subdivided adaptively. Off-surface velocities of a uniform density (exact: uniform inside,
+    """"Near" is closer than the element's near_ratio (1.0 element diameters for flat P1
+    triangles, 1.5 for curved P2: BemSurface.near_ratio): those pairs are subdivided
+    adaptively. Off-surface velocities of a uniform density (exact: uniform inside,
     the translating-sphere field outside) keep the accuracy of the discretisation from half
     an element down to 1e-3 element sizes from the surface."""
     m = unit_sphere(3, order)
@@ -165,6 +166,28 @@ def test_near_singular_off_surface_targets(order):
               + 0.25 * (U / R**3 - 3 * xd[:, None] * xo / R**5))
         assert np.abs(ui - U).max() < 2.5 * base
         assert np.abs(uo - ue).max() < 2.5 * base
+
+
+def test_the_element_sets_the_adaptive_radius_unless_the_options_do():
+    """Flat P1 triangles take the adaptive rule within 1.0 diameters, curved P2 and Loop
+    elements within 1.5 (BemSurface.near_ratio); BemOptions.near_ratio overrides both, and
+    the P1 operator at 1.0 stays within the discretisation error of the one at 1.5 (on the
+    642-node sphere the P1 rotation error is 6.2e-3, test above; the two differ by far
+    less)."""
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    p1, p2 = unit_sphere(3, 1), unit_sphere(2, 2)
+    loop = make_operator("loop", subdivision_sphere(2)).bem_surface()
+    assert single_layer(p1).near_ratio == 1.0
+    assert single_layer(p2).near_ratio == 1.5
+    assert loop.near_ratio == 1.5
+    assert single_layer(p1, options=BemOptions(near_ratio=1.5)).near_ratio == 1.5
+    Om = np.array([0.2, 1.0, -0.4])
+    f = 3 * np.cross(Om, np.asarray(p1.points))  # the rigid rotation's density
+    u1 = single_layer(p1).apply(f)
+    u15 = single_layer(p1, options=BemOptions(near_ratio=1.5)).apply(f)
+    assert np.abs(u1 - u15).max() < 0.1 * 6.2e-3 * np.linalg.norm(Om)
 
 
 def test_loop_surface_single_layer():

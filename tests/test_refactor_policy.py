@@ -226,3 +226,63 @@ def test_dropped_sparse_factorisations_free_their_memory():
     two, growth = (int(x) for x in out.stdout.split())
     assert two > 0
     assert growth < two, (growth, two)
+
+
+def test_a_stale_factorisation_costs_at_most_one_restart_cycle(monkeypatch):
+    """A factorisation kept across edge flips (built on the old connectivity, at the old
+    geometry) can be a poor preconditioner: here the 162-node oblate near the wall, twisted
+    about the vorticity axis (half a turn from pole to pole) and re-triangulated by 92 flips.
+    It gets a budget of as many iterations as a new factorisation costs
+    (``LaggedFactorisation.budget``: 45 at this size); then a fresh factorisation takes
+    over. Counted as single-layer products (matvecs of the saddle system): at most that budget
+    (and the iteration that exceeds it) plus the fresh solve and the residual checks, and the
+    reported iterations include the failed attempt; the velocity is the fresh model's to the
+    GMRES tolerance. (Before the cap this stale solve ran the full 400 iterations and
+    reported only the fresh one's.)"""
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.dynamics.semi_implicit import SaddleSystem
+    from vesifem.geometry.flips import delaunay_flips
+    from vesifem.geometry.mesh import SurfaceMesh
+    from vesifem.operators import make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    X = np.asarray(mesh.points).copy()
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    tri = np.asarray(mesh.triangles)
+    c = X.mean(axis=0)
+    P = X - c
+    phi = 0.6 * np.pi * P[:, 2] / np.abs(P[:, 2]).max()
+    Q = c + np.stack([np.cos(phi) * P[:, 0] - np.sin(phi) * P[:, 1],
+                      np.sin(phi) * P[:, 0] + np.cos(phi) * P[:, 1], P[:, 2]], axis=1)
+    flipped, n_flips = delaunay_flips(Q, tri)
+    assert n_flips > 50
+
+    def model(points, triangles):
+        op = make_operator("fem-p1-lumped", SurfaceMesh(points, triangles))
+        return VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
+
+    old = model(X, tri)
+    old.solve_semi_implicit(X, 0.05)
+    fresh = model(Q, flipped)
+    ref = fresh.solve_semi_implicit(Q, 0.05)
+    kept = model(Q, flipped)
+    kept.preconditioner = old.preconditioner  # as a run does across flips
+    calls = [0]
+    matvec = SaddleSystem.matvec
+
+    def counted(self, z):
+        calls[0] += 1
+        return matvec(self, z)
+
+    monkeypatch.setattr(SaddleSystem, "matvec", counted)
+    vf = kept.solve_semi_implicit(Q, 0.05)
+    # the price of a factorisation of the (3N + N + 1)² system (velocities, tensions, pressure)
+    cycle = int(np.ceil(factorisation_cost(4 * Q.shape[0] + 1)))
+    assert old.preconditioner.factorisations == 2  # the stale one was replaced
+    assert vf.gmres_iterations > cycle  # the failed attempt is reported
+    # one product per iteration, plus three per attempt (scipy's initial and final
+    # residuals, the true-residual check of vesifem.linalg)
+    assert calls[0] <= vf.gmres_iterations + 6
+    assert vf.gmres_iterations <= cycle + 1 + ref.gmres_iterations
+    assert np.abs(vf.velocity - ref.velocity).max() <= 1e-6 * np.abs(ref.velocity).max()

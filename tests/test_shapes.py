@@ -113,7 +113,11 @@ def test_gmsh_bad_input():
 def test_ellipsoid_max_curvature():
     """Against independent closed forms: 1/R on a sphere; at the end (a, 0, 0) of the x axis
     of the ellipsoid (a, b, c) the principal curvatures are a/b² and a/c²; on a spheroid
-    H + sqrt(H² - K) from the spheroid formulas of :mod:`vesifem.geometry.spheroid`."""
+    (a, a, c) at polar angle θ, with D = sqrt(a² cos²θ + c² sin²θ), the meridional and
+    parallel curvatures ac/D³ and c/(aD), whose mean and product are the H and K of
+    :mod:`vesifem.geometry.spheroid` (checked). Not H + sqrt(H² - K): at the umbilic poles
+    H² - K is rounding noise (3e-14 of 68) and its square root a 2e-8 relative error, which
+    failed rtol = 1e-10 on one machine's libm."""
     from vesifem.geometry import ellipsoid_max_curvature, spheroid_curvatures
     from vesifem.geometry.spheroid import spheroid_point
 
@@ -125,8 +129,12 @@ def test_ellipsoid_max_curvature():
     for a, c in ((1.3, 0.59), (0.59, 2.87)):
         th = np.linspace(0.0, np.pi, 9)
         H, K, _ = spheroid_curvatures(a, c, th)
+        D = np.sqrt(a * a * np.cos(th) ** 2 + c * c * np.sin(th) ** 2)
+        k_meridian, k_parallel = a * c / D**3, c / (a * D)
+        assert np.allclose((k_meridian + k_parallel) / 2, H, rtol=1e-13)
+        assert np.allclose(k_meridian * k_parallel, K, rtol=1e-13)
         k = ellipsoid_max_curvature(spheroid_point(a, c, th, 0.3), [a, a, c])
-        assert np.allclose(k, H + np.sqrt(np.maximum(H * H - K, 0.0)), rtol=1e-10)
+        assert np.allclose(k, np.maximum(k_meridian, k_parallel), rtol=1e-10)
 
 
 @pytest.mark.parametrize("grading", [0.0, 1.0])

@@ -162,9 +162,11 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     smallest angle >= 15° and largest edge ratio <= 5 at every row, area and volume kept.
     Without flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
 
-    Measured (2026-12-18, benchmarks/bench_mesh_quality.py, the same scenes; smallest angle
-    / largest ratio): Ca = 0.7 wall 20.1° / 4.02, free space 20.1° / 3.66; Ca = 2 wall
-    20.3° / 4.10, free space 19.7° / 4.07; Ca = 10 wall 20.0° / 4.96, free space 20.0° / 4.58.
+    Measured (2026-12-19, benchmarks/bench_mesh_quality.py, the same scenes; smallest angle
+    / largest ratio): Ca = 0.7 wall 20.2° / 4.02, free space 20.0° / 3.61; Ca = 2 wall
+    20.3° / 4.10, free space 20.3° / 4.07; Ca = 10 wall 20.0° / 4.96, free space 20.0° / 4.59
+    (2026-12-18, before the P1 adaptive radius 1.0 and the stale-factorisation budget: the
+    same to ±0.55° and ±0.05).
     At Ca = 2 and 10 the largest ratio is a transient at γ̇t 3.5-4.5 (after γ̇t 10 at most
     4.12); the margin is small at Ca = 10 near the wall. Before, with the one-sided spring
     (length_repulsion = 0, regularize = 2): 16.0-18.8° / 5.68-6.77; the umbrella alone:

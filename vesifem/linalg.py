@@ -49,7 +49,16 @@ class KrylovResult:
             self.residual <= slack * rtol
 
 
-def _solve(fn: Callable, A, b: np.ndarray, rtol: float, **kwargs) -> KrylovResult:
+class _Budget(Exception):
+    """The iteration budget of a Krylov solve is spent (raised from its callback)."""
+
+
+#: KrylovResult.info of a solve stopped by its iteration budget
+BUDGET_SPENT = -100
+
+
+def _solve(fn: Callable, A, b: np.ndarray, rtol: float, budget: int | None = None,
+           **kwargs) -> KrylovResult:
     b = np.asarray(b, dtype=np.float64)
     bnorm = float(np.linalg.norm(b))
     if bnorm == 0.0:
@@ -58,14 +67,20 @@ def _solve(fn: Callable, A, b: np.ndarray, rtol: float, **kwargs) -> KrylovResul
 
     def cb(_):
         count[0] += 1
+        if budget is not None and count[0] > budget:
+            raise _Budget
 
-    x, info = fn(A, b, atol=0.0, callback=cb, **{tolerance_keyword(fn): rtol}, **kwargs)
+    try:
+        x, info = fn(A, b, atol=0.0, callback=cb, **{tolerance_keyword(fn): rtol}, **kwargs)
+    except _Budget:  # scipy keeps its iterate to itself: the solve is abandoned
+        return KrylovResult(np.full_like(b, np.nan), BUDGET_SPENT, count[0], np.inf)
     residual = float(np.linalg.norm(A @ x - b)) / bnorm
     return KrylovResult(x, int(info), count[0], residual)
 
 
 def gmres(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None,
-          restart: int = 60, maxiter: int | None = None) -> KrylovResult:
+          restart: int = 60, maxiter: int | None = None,
+          budget: int | None = None) -> KrylovResult:
     """Restarted GMRES (scipy) for A x = b to relative residual ``rtol``.
 
     Args:
@@ -76,12 +91,17 @@ def gmres(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None
         M: preconditioner (a matrix or LinearOperator approximating A⁻¹).
         restart: restart length.
         maxiter: restart cycles.
+        budget: inner iterations in all (across restarts) beyond which the solve is abandoned
+            unconverged (at the iteration after them): ``info`` :data:`BUDGET_SPENT`, x NaN,
+            residual inf (None: no budget beyond ``maxiter`` cycles). A cycle can end early,
+            on scipy's estimate of the preconditioned residual, and the next one go on to
+            the tolerance: a budget counts iterations where ``maxiter`` counts cycles.
 
     Returns:
         :class:`KrylovResult` (iterations: inner iterations); b = 0 gives x = 0 at once.
     """
-    return _solve(sla.gmres, A, b, rtol, x0=x0, M=M, restart=restart, maxiter=maxiter,
-                  callback_type="pr_norm")
+    return _solve(sla.gmres, A, b, rtol, budget, x0=x0, M=M, restart=restart,
+                  maxiter=maxiter, callback_type="pr_norm")
 
 
 def cg(A, b: np.ndarray, rtol: float, *, x0: np.ndarray | None = None, M=None,

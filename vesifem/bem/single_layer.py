@@ -38,15 +38,16 @@ class WallContactError(ValueError):
 class BemOptions:
     """Quadrature choices (see :mod:`vesifem.bem.quadrature`).
 
-    ``near_ratio``: "near" means closer than 1.5 element diameters to the element's centre;
-    those pairs are integrated adaptively. Pairs beyond ``far_ratio`` diameters use the 3-point
-    rule, the
-    rest the 7-point rule. tests/test_bem.py checks the resulting accuracy against refined
-    reference integrals for targets at 1e-3 to 10 element sizes.
+    ``near_ratio``: "near" means closer than ``near_ratio`` element diameters to the element's
+    centre; those pairs are integrated adaptively. None (the default) takes the element's own
+    (:attr:`BemSurface.near_ratio`: 1.0 for flat P1 triangles, 1.5 for curved P2 and Loop
+    elements). Pairs beyond ``far_ratio`` diameters use the 3-point rule, the rest the 7-point
+    rule. tests/test_bem.py checks the resulting accuracy against refined reference integrals
+    for targets at 1e-3 to 10 element sizes.
     """
 
     far_ratio: float = 4.0
-    near_ratio: float = 1.5
+    near_ratio: float | None = None
     far_degree: int = 2
     mid_degree: int = 5
     leaf_degree: int = 5
@@ -73,6 +74,15 @@ class BemSurface:
     """Topology-dependent parts of a boundary-element surface (reused when nodes move).
 
     Use :meth:`from_mesh` (P1/P2 Lagrange elements) or :meth:`from_loop` (Loop elements).
+
+    ``near_ratio`` is the element's default adaptive-quadrature radius in diameters
+    (:class:`BemOptions`): 1.5 for curved elements, 1.0 for flat P1 triangles, on which the
+    adaptive rule is needed less far out. Measured (``benchmarks/output/bench_quadrature.csv``,
+    v = 0.635 spheroids 0.1 above the wall): at 1.0 the P1 assembly takes 10-34 % less time
+    and its error against a refined reference grows by 0.5-18 % of 4e-6-1.8e-4, far below the
+    1e-3 discretisation error of the collocated P1 layer; on P2 (``bench_quadrature_p2.csv``)
+    1.0 doubles the 1e-5 error of the sphere solutions at 2562 nodes and lowers their fitted
+    order from 3.7 to 3.2, hence 1.5 there.
     """
 
     kind: str
@@ -84,6 +94,7 @@ class BemSurface:
     _data_fn: Callable[[np.ndarray], tuple] = field(repr=False)
     _targets_fn: Callable[[np.ndarray], np.ndarray] = field(repr=False)
     element: int = LAGRANGE
+    near_ratio: float = 1.5
 
     @staticmethod
     def _csr(targets: np.ndarray, elems: np.ndarray, uv: np.ndarray, n: int):
@@ -103,7 +114,7 @@ class BemSurface:
                                mesh.n_points)
         return cls("lagrange", mesh.n_points, ptr, el, uv, tri[:, :3],
                    lambda X: lagrange_data(X, tri), lambda X: np.asarray(X, dtype=np.float64),
-                   LAGRANGE)
+                   LAGRANGE, 1.0 if order == 1 else 1.5)
 
     @classmethod
     def from_loop(cls, elements, limit_matrix) -> BemSurface:
@@ -144,6 +155,9 @@ class SingleLayer:
         self.wall = bool(wall)
         self.viscosity = float(viscosity)
         self.options = options
+        #: the adaptive-quadrature radius in element diameters (options, else the element's)
+        self.near_ratio = float(surface.near_ratio if options.near_ratio is None
+                                else options.near_ratio)
         self.green = greens.BLAKE if wall else greens.OSEEN
         self.data = surface._data_fn(points)
         self.targets = np.ascontiguousarray(surface._targets_fn(points))
@@ -200,7 +214,7 @@ class SingleLayer:
                            np.ascontiguousarray(pair_elem, dtype=np.int64), s.sing_ptr,
                            s.sing_elem, s.sing_uv, self.centre, self.diam, self.far_rule,
                            self.mid_rule, self.leaf_pts, self.leaf_w, self.gl_x, self.gl_w,
-                           o.far_ratio, o.near_ratio, o.max_depth, self.scale, out, counts)
+                           o.far_ratio, self.near_ratio, o.max_depth, self.scale, out, counts)
         self.kernel_evaluations = counts.sum(axis=0)
         return out
 
@@ -221,7 +235,7 @@ class SingleLayer:
         single_layer_kernel(self.green, s.element, self.data, targets,
                             ptr, se, suv, self.centre, self.diam,
                             self.far_rule, self.mid_rule, self.leaf_pts, self.leaf_w,
-                            self.gl_x, self.gl_w, o.far_ratio, o.near_ratio, o.max_depth,
+                            self.gl_x, self.gl_w, o.far_ratio, self.near_ratio, o.max_depth,
                             matrix_mode, density, 1.0 / (8.0 * np.pi * self.viscosity), out,
                             counts)
         self.kernel_evaluations = counts.sum(axis=0)

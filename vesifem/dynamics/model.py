@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -350,17 +350,32 @@ class VesicleModel:
             snapshot, lambda points, wdt: self._saddle_system(np.asarray(points), wdt)[0])
 
     def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray, dt: float,
-                      points: np.ndarray | None = None) -> tuple[linalg.KrylovResult, bool]:
-        """GMRES on the saddle system; a stale factorisation that fails is rebuilt once."""
+                      points: np.ndarray | None = None,
+                      spent: linalg.KrylovResult | None = None
+                      ) -> tuple[linalg.KrylovResult, bool]:
+        """GMRES on the saddle system, preconditioned by a lagged factorisation.
+
+        A kept (stale) factorisation gets a budget of iterations, the price of a new one
+        (:meth:`LaggedFactorisation.budget`: 97 at 642 nodes, 213 at 2562): if it does not
+        converge within them, it is discarded and the solve starts again with a fresh one
+        (``spent``: the failed attempt, whose iterations the result includes). Before, a bad
+        stale one could take the full 400 iterations before it was dropped (measured: 388 in
+        one step after edge flips, a factorisation of the old connectivity being kept across
+        them). The fresh attempt starts from its own preconditioned right-hand side, not from
+        the failed iterate: on the 162-node oblate that takes 1 iteration where the failed
+        iterate took 4."""
         pre = self.preconditioner
         P, fresh = pre.preconditioner(system, dt, points)
-        r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P, restart=40,
-                         maxiter=10)
+        r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P,
+                         restart=pre.max_iterations, maxiter=10,
+                         budget=None if fresh else pre.budget())
+        if spent is not None:
+            r = replace(r, iterations=r.iterations + spent.iterations)
         if not r.converged(self.gmres_rtol) and not fresh:
             pre.discard_current()
-            return self._solve_saddle(system, rhs, dt, points)
+            return self._solve_saddle(system, rhs, dt, points, spent=r)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the semi-implicit solve did not converge: relative residual "
                               f"{r.residual:.2e} after {r.iterations} GMRES iterations")
-        pre.record(r.iterations)
+        pre.record(r.iterations if spent is None else r.iterations - spent.iterations)
         return r, fresh

@@ -246,7 +246,8 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     sh, m = scene.shape, scene.model
     if sh.relax_time <= 0:
         return X
-    kwargs = dict(model_kwargs, area_relaxation=max(m.area_relaxation, RELAX_AREA_RELAXATION))
+    kwargs: dict = {**model_kwargs,
+                    "area_relaxation": max(m.area_relaxation, RELAX_AREA_RELAXATION)}
     model = VesicleModel(op, wall=False, shear_rate=0.0, **kwargs)
     P = op.surface_points(X)
     area0, volume0 = op.conserved_measures(X)[:2]

@@ -367,6 +367,17 @@ class LaggedFactorisation:
         self._entries = entries
         self._current = None
 
+    def budget(self) -> int:
+        """GMRES iterations that a solve with the current, kept factorisation may take before
+        it is abandoned for a fresh one: the price of a new factorisation (``cost``, at least
+        ``max_iterations``). Rent-or-buy within one solve: a stale factorisation that does
+        not converge in as many iterations as a new one costs has cost at most twice what
+        refactorising at once would have (a kept factorisation across edge flips took up to
+        388 iterations in one solve, where the price at 642 nodes is 97)."""
+        if self._current is None:
+            raise RuntimeError("budget() needs a current factorisation (preconditioner())")
+        return max(self.max_iterations, int(np.ceil(self._current.cost)))
+
     def discard_current(self) -> None:
         """Drop the factorisation just used (it failed: the next call rebuilds it)."""
         self._entries = [e for e in self._entries if e is not self._current]
