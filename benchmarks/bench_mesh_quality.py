@@ -17,7 +17,7 @@ run's seconds.
 
 Run: ``.venv/bin/python benchmarks/bench_mesh_quality.py [--runs runs/mesh-quality]
 [--springs 0.7:1:3 0.7:1:2] [--ca 0.7 2 10] [--walls wall free] [--end 40]
-[--operators fem-p1-lumped fem-p1]``
+[--operators fem-p1-lumped fem-p1] [--finished-only]``
 (the table holds the cases of that call; a last call with every case reads the finished ones
 back).
 """
@@ -59,8 +59,10 @@ def case_name(ca: float, wall: bool, eps: float, rho: float, regularize: float,
 
 
 def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: float,
-             regularize: float, operator: str = "fem-p1-lumped") -> dict:
-    """Run, resume or read back one case; its row of the table."""
+             regularize: float, operator: str = "fem-p1-lumped",
+             run_missing: bool = True) -> dict | None:
+    """Run, resume or read back one case; its row of the table (None: not finished and
+    ``run_missing`` is False)."""
     from vesifem.dynamics.outputs import read_diagnostics
     from vesifem.dynamics.run import run
     from vesifem.dynamics.scene import Scene
@@ -68,6 +70,9 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
     out = runs / case_name(ca, wall, eps, rho, regularize, operator)
     summary = out / "summary.json"
     done = summary.exists() and json.loads(summary.read_text()).get("status") == "completed"
+    if not done and not run_missing:
+        print(f"not finished, left out: {out}", flush=True)
+        return None
     if not done:
         scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize, operator),
                                 name=out.name)
@@ -94,14 +99,18 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
 
 
 def main(runs: Path, springs: list[str], cas: list[float], end: float,
-         walls: list[bool], operators: list[str] = ("fem-p1-lumped",)) -> None:
+         walls: list[bool], operators: list[str] = ("fem-p1-lumped",),
+         run_missing: bool = True) -> None:
     rows = []
     for operator in operators:
         for spec in springs:
             eps, rho, regularize = (float(x) for x in spec.split(":"))
             for ca in cas:
                 for wall in walls:
-                    row = run_case(runs, ca, wall, eps, rho, end, regularize, operator)
+                    row = run_case(runs, ca, wall, eps, rho, end, regularize, operator,
+                                   run_missing)
+                    if row is None:
+                        continue
                     print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                     for k, v in row.items()), flush=True)
                     rows.append(row)
@@ -122,5 +131,8 @@ if __name__ == "__main__":
     ap.add_argument("--walls", nargs="+", choices=["wall", "free"], default=["wall", "free"])
     ap.add_argument("--operators", nargs="+", default=["fem-p1-lumped"],
                     help="bending operators (those that take edge flips and smoothing)")
+    ap.add_argument("--finished-only", action="store_true",
+                    help="tabulate the finished cases, run nothing")
     a = ap.parse_args()
-    main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls], a.operators)
+    main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls], a.operators,
+         not a.finished_only)

@@ -228,10 +228,30 @@ def test_dropped_sparse_factorisations_free_their_memory():
     assert growth < two, (growth, two)
 
 
-def test_a_stale_factorisation_costs_at_most_one_restart_cycle(monkeypatch):
+def test_a_krylov_budget_counts_iterations_across_restarts():
+    """``linalg.gmres(budget=k)`` abandons a solve at its (k+1)-th inner iteration whatever
+    the restart length (info BUDGET_SPENT, no iterate), and leaves a solve that converges
+    within k iterations as it is (the same iterate, bit for bit). The system: diagonal, 200
+    distinct eigenvalues in [1, 1e3], on which restarted GMRES(20) needs more than 30
+    iterations to reach 1e-10 (asserted)."""
+    from vesifem import linalg
+
+    A = np.diag(np.linspace(1.0, 1e3, 200))
+    b = np.random.default_rng(1).normal(size=200)
+    free = linalg.gmres(A, b, 1e-10, restart=20, maxiter=50)
+    assert free.info == 0 and free.iterations > 30
+    cut = linalg.gmres(A, b, 1e-10, restart=20, maxiter=50, budget=30)
+    assert cut.info == linalg.BUDGET_SPENT and cut.iterations == 31
+    assert not cut.converged(1e-10)
+    whole = linalg.gmres(A, b, 1e-10, restart=20, maxiter=50, budget=free.iterations)
+    assert whole.info == 0 and whole.iterations == free.iterations
+    assert np.array_equal(whole.x, free.x)
+
+
+def test_a_stale_factorisation_is_abandoned_after_its_price_in_iterations(monkeypatch):
     """A factorisation kept across edge flips (built on the old connectivity, at the old
     geometry) can be a poor preconditioner: here the 162-node oblate near the wall, twisted
-    about the vorticity axis (half a turn from pole to pole) and re-triangulated by 92 flips.
+    about the vorticity axis (by ±0.6π from pole to pole) and re-triangulated by 92 flips.
     It gets a budget of as many iterations as a new factorisation costs
     (``LaggedFactorisation.budget``: 45 at this size); then a fresh factorisation takes
     over. Counted as single-layer products (matvecs of the saddle system): at most that budget
