@@ -13,11 +13,14 @@ edge ratio over the rows (every 0.5 γ̇t), the median ratio, the fraction of ro
 ratio above 5 (the issue's target), the area and reduced-volume drift, the last β and θ,
 the edge flips, the GMRES iterations per output row (median, largest), the seconds of the
 single-layer assembly and of the saddle solve (``timings_seconds``: bem, tension) and the
-run's seconds.
+run's seconds; and the smallest angle and edge ratio of the initial mesh, before the
+relaxation (the diagnostics start at the first output row), with ``[shape]
+smoothing_passes`` (``--smoothing-passes``; the case names get ``-sm<passes>``).
 
 Run: ``.venv/bin/python benchmarks/bench_mesh_quality.py [--runs runs/mesh-quality]
 [--springs 0.7:1:3 0.7:1:2] [--ca 0.7 2 10] [--walls wall free] [--end 40]
-[--operators fem-p1-lumped fem-p1] [--finished-only]``
+[--operators fem-p1-lumped fem-p1] [--smoothing-passes 200] [--out mesh_quality.csv]
+[--finished-only]``
 (the table holds the cases of that call; a last call with every case reads the finished ones
 back).
 """
@@ -35,12 +38,14 @@ OUT = Path(__file__).parent / "output"
 
 
 def scene_dict(ca: float, wall: bool, eps: float, rho: float, end: float,
-               regularize: float = 2.0, operator: str = "fem-p1-lumped") -> dict:
+               regularize: float = 2.0, operator: str = "fem-p1-lumped",
+               smoothing: int = 0) -> dict:
     """The slow test's tank-treading scene with the spring (ε, ρ) and the smoothing rate
     ``regularize`` (``dt_max`` 0.25, lowered to the smoothing's limit 0.5/regularize), on the
-    bending ``operator`` (the slow test's is fem-p1-lumped)."""
+    bending ``operator`` (the slow test's is fem-p1-lumped), the initial mesh smoothed by
+    ``smoothing`` passes (``[shape] smoothing_passes``)."""
     return {"shape": {"kind": "prolate", "reduced_volume": 0.635, "level": 3,
-                      "relax_time": 0.2, "relax_dt": 0.02},
+                      "relax_time": 0.2, "relax_dt": 0.02, "smoothing_passes": smoothing},
             "model": {"operator": operator, "wall": wall, "height": 1.1, "ca": ca,
                       "area_relaxation": 10.0, "volume_correction": True,
                       "area_correction": True, "volume_constraint": True,
@@ -53,35 +58,41 @@ def scene_dict(ca: float, wall: bool, eps: float, rho: float, end: float,
 
 
 def case_name(ca: float, wall: bool, eps: float, rho: float, regularize: float,
-              operator: str) -> str:
+              operator: str, smoothing: int = 0) -> str:
     return (f"{operator}-ca{ca:g}-{'wall' if wall else 'free'}-eps{eps:g}-rho{rho:g}"
-            f"-reg{regularize:g}")
+            f"-reg{regularize:g}" + (f"-sm{smoothing}" if smoothing else ""))
 
 
 def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: float,
              regularize: float, operator: str = "fem-p1-lumped",
-             run_missing: bool = True) -> dict | None:
+             run_missing: bool = True, smoothing: int = 0) -> dict | None:
     """Run, resume or read back one case; its row of the table (None: not finished and
     ``run_missing`` is False)."""
+    from vesifem.dynamics.monitor import mesh_quality
     from vesifem.dynamics.outputs import read_diagnostics
+    from vesifem.dynamics.prepare import initial_mesh
     from vesifem.dynamics.run import run
     from vesifem.dynamics.scene import Scene
 
-    out = runs / case_name(ca, wall, eps, rho, regularize, operator)
+    out = runs / case_name(ca, wall, eps, rho, regularize, operator, smoothing)
     summary = out / "summary.json"
     done = summary.exists() and json.loads(summary.read_text()).get("status") == "completed"
     if not done and not run_missing:
         print(f"not finished, left out: {out}", flush=True)
         return None
     if not done:
-        scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize, operator),
-                                name=out.name)
+        scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize, operator,
+                                           smoothing), name=out.name)
         run(scene, out=out, resume=(out / "checkpoint.npz").exists(), progress=False)
+    mesh0 = initial_mesh(Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize,
+                                                    operator, smoothing)))
+    angle0, ratio0 = mesh_quality(np.asarray(mesh0.points), np.asarray(mesh0.corners))
     s = json.loads(summary.read_text())
     d = read_diagnostics(out / "diagnostics.csv")
     ratio = d["edge_ratio"]
     return dict(operator=operator, ca=ca, wall=wall, length_equalisation=eps, length_repulsion=rho,
-                regularize=regularize,
+                regularize=regularize, smoothing_passes=smoothing,
+                initial_min_angle_deg=angle0, initial_edge_ratio=ratio0,
                 status=s["status"], t_final=float(d["t"][-1]),
                 min_angle_deg=float(d["min_angle_deg"].min()),
                 max_edge_ratio=float(ratio.max()), median_edge_ratio=float(np.median(ratio)),
@@ -100,7 +111,8 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
 
 def main(runs: Path, springs: list[str], cas: list[float], end: float,
          walls: list[bool], operators: list[str] = ("fem-p1-lumped",),
-         run_missing: bool = True) -> None:
+         run_missing: bool = True, smoothing: int = 0,
+         table: str = "mesh_quality.csv") -> None:
     rows = []
     for operator in operators:
         for spec in springs:
@@ -108,14 +120,14 @@ def main(runs: Path, springs: list[str], cas: list[float], end: float,
             for ca in cas:
                 for wall in walls:
                     row = run_case(runs, ca, wall, eps, rho, end, regularize, operator,
-                                   run_missing)
+                                   run_missing, smoothing)
                     if row is None:
                         continue
                     print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                                     for k, v in row.items()), flush=True)
                     rows.append(row)
     OUT.mkdir(exist_ok=True)
-    with open(OUT / "mesh_quality.csv", "w", newline="") as fh:
+    with open(OUT / table, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -133,6 +145,9 @@ if __name__ == "__main__":
                     help="bending operators (those that take edge flips and smoothing)")
     ap.add_argument("--finished-only", action="store_true",
                     help="tabulate the finished cases, run nothing")
+    ap.add_argument("--smoothing-passes", type=int, default=0,
+                    help="[shape] smoothing_passes of the initial mesh (0: as the slow test)")
+    ap.add_argument("--out", default="mesh_quality.csv", help="table name in benchmarks/output")
     a = ap.parse_args()
     main(a.runs, a.springs, a.ca, a.end, [w == "wall" for w in a.walls], a.operators,
-         not a.finished_only)
+         not a.finished_only, a.smoothing_passes, a.out)

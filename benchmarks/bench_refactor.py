@@ -13,7 +13,14 @@ thread (as a sweep worker runs), with two policies of
 Writes benchmarks/output/bench_refactor.csv: s/step (everything after the operator set-up),
 solve and factorisation seconds, GMRES iterations, factorisations.
 
-Run: ``.venv/bin/python benchmarks/bench_refactor.py [--levels 3 4] [--steps 20]``.
+With ``--prices``: the price of one factorisation in GMRES iterations for each factoriser
+(:func:`~vesifem.dynamics.semi_implicit.dense_lu` where the backend stores G and the system
+has at most 11000 unknowns, :func:`~vesifem.dynamics.semi_implicit.near_field_lu`), measured
+on the initial system of each level, written to benchmarks/output/bench_refactor_prices.csv
+(the data of :func:`~vesifem.dynamics.semi_implicit.near_field_cost`).
+
+Run: ``.venv/bin/python benchmarks/bench_refactor.py [--levels 3 4] [--steps 20]`` and
+``... --prices --levels 2 3 4 5``.
 """
 
 from __future__ import annotations
@@ -76,12 +83,81 @@ def case(level: int, steps: int, policy: str, dt: float) -> dict:
                 gmres_total=int(sum(its)))
 
 
+def _median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def price_case(level: int, dt: float) -> dict:
+    """The price of one factorisation in GMRES iterations, for each factoriser, on the
+    system of the paper's set-up at its initial geometry: the median seconds of a
+    factorisation (3, one where it takes over 5 s) over the median seconds of an iteration
+    (one preconditioner solve and one matvec of the system, 10), with the ``auto``
+    single-layer backend of that size."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_backends import _shape
+
+    from vesifem.bem import BemOptions
+    from vesifem.bem.backends import resolve_backend
+    from vesifem.dynamics import semi_implicit as si
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.operators import make_operator
+
+    mesh, P = _shape(level)
+    op = make_operator("fem-p1-lumped", mesh)
+    model = VesicleModel(op, wall=True, shear_rate=2.0, area_relaxation=10.0,
+                         volume_constraint=True, bem_options=BemOptions(backend="auto"))
+    system = model.saddle_system(P, dt)
+    z = np.random.default_rng(0).standard_normal(system.size)
+    row = dict(nodes=P.shape[0], size=system.size,
+               backend=resolve_backend(P.shape[0], model.bem_options),
+               matvec_s=_median_seconds(lambda: system.matvec(z), 10))
+    factorisers = {"near_field_lu": si.near_field_lu}
+    if system.G.dense() is not None and system.size <= 11000:
+        factorisers["dense_lu"] = si.dense_lu
+    for name, factorise in factorisers.items():
+        t0 = time.perf_counter()
+        solve = factorise(system)
+        first = time.perf_counter() - t0
+        seconds = first if first > 5.0 else \
+            float(np.median([first, *(_median_seconds(lambda: factorise(system), 1)
+                                      for _ in range(2))]))
+        psolve = _median_seconds(lambda: solve(z), 10)
+        row[f"{name}_s"] = seconds
+        row[f"{name}_solve_s"] = psolve
+        row[f"{name}_price"] = seconds / (psolve + row["matvec_s"])
+    return row
+
+
+def prices(levels, dt):
+    from vesifem.io.tables import write_csv
+
+    rows = []
+    for level in levels:
+        r = subprocess.run([sys.executable, __file__, "--price", str(level), str(dt)],
+                           capture_output=True, text=True, env=_one_thread())
+        if r.returncode != 0:
+            print(r.stderr[-2000:])
+            continue
+        rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), flush=True)
+        write_csv(OUT / "bench_refactor_prices.csv", rows)
+
+
+def _one_thread() -> dict:
+    return dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+                MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+
+
 def main(levels, steps, dt):
     from vesifem.io.tables import write_csv
 
     OUT.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
-               MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    env = _one_thread()
     rows = []
     for level in levels:
         for policy in POLICIES:
@@ -99,10 +175,17 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--case":
         print(json.dumps(case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
                               float(sys.argv[5]))))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--price":
+        print(json.dumps(price_case(int(sys.argv[2]), float(sys.argv[3]))))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4])
         ap.add_argument("--steps", type=int, default=20)
         ap.add_argument("--dt", type=float, default=0.025)
+        ap.add_argument("--prices", action="store_true",
+                        help="the factorisation price table instead of the policy table")
         a = ap.parse_args()
-        main(a.levels, a.steps, a.dt)
+        if a.prices:
+            prices(a.levels, a.dt)
+        else:
+            main(a.levels, a.steps, a.dt)

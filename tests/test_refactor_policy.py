@@ -1,11 +1,13 @@
 """The rent-or-buy refactorisation policy of the lagged saddle-system preconditioner.
 
 The policy (``LaggedFactorisation``) retires a factorisation once the GMRES iterations of its
-solves add up to the price of a new one. For an iteration count that grows linearly with the
-age of the factorisation, it_k = c k, a cycle of m solves costs R + c m²/2, least per solve at
-m = √(2R/c), which is exactly where the accumulated iterations reach R; for any sequence the
-rule costs at most twice the best choice in hindsight (the ski-rental bound). Both are checked
-on synthetic iteration counts against the best fixed cycle length found by enumeration.
+solves beyond its first (fresh) solve's add up to the price of a new one. For an excess that
+grows linearly with the age of the factorisation, it_k = b + c k, a cycle of m solves costs
+R + b m + c m²/2, least per solve at m = √(2R/c), which is exactly where the accumulated excess
+reaches R; for any sequence the rule costs at most twice the best choice in hindsight (the
+ski-rental bound). Both are checked on synthetic iteration counts against the best fixed cycle
+length found by enumeration, with b = 1 (an exact preconditioner when fresh: the dense LU) and
+b = 20 (the near-field LU).
 """
 
 from __future__ import annotations
@@ -16,7 +18,11 @@ import numpy as np
 import pytest
 from conftest import oblate_saddle_system
 
-from vesifem.dynamics.semi_implicit import LaggedFactorisation, factorisation_cost
+from vesifem.dynamics.semi_implicit import (
+    LaggedFactorisation,
+    factorisation_cost,
+    near_field_cost,
+)
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,20 @@ def test_linear_growth_costs_what_the_best_cycle_costs(price, slope):
     assert cost <= 1.1 * best
 
 
+@pytest.mark.parametrize("price,slope", [(30.0, 0.6), (30.0, 2.0), (100.0, 0.6)])
+def test_an_inexact_preconditioner_is_charged_only_what_its_age_adds(price, slope):
+    """The near-field LU's solves take ≈ 20 iterations even when fresh (measured at 642
+    nodes: 24 fresh, +0.6 per step; its price ≈ 30, :func:`near_field_cost`). Charging whole
+    solves retired it after two (35 iterations' worth per solve against 26 for the best
+    cycle at price 30, slope 0.6): the baseline is paid by every choice."""
+    def iterations(age):
+        return 20 + slope * age
+
+    steps = 400
+    cost, _ = _simulate(price, iterations, steps)
+    assert cost <= 1.1 * _best_fixed_cycle(price, iterations, steps)
+
+
 @pytest.mark.parametrize("jump", [5.0, 40.0, 200.0])
 def test_any_growth_costs_at_most_the_ski_rental_bound(jump):
     def iterations(age):  # flat, then a jump: the worst case of rent or buy
@@ -111,6 +131,13 @@ def test_the_price_grows_with_the_system_as_measured():
     assert factorisation_cost(10249) == pytest.approx(13.4 / 0.0615, rel=0.1)
 
 
+def test_the_near_field_price_is_the_measured_one():
+    # near_field_cost's docstring: factorisation / iteration seconds measured at four sizes
+    # (benchmarks/output/bench_refactor_prices.csv); the power law is within 25 % of each
+    for size, price in [(649, 32.6), (2569, 30.0), (10249, 31.3), (40969, 15.8)]:
+        assert near_field_cost(size) == pytest.approx(price, rel=0.25)
+
+
 @pytest.mark.parametrize("operator", ["fem-p1-lumped", "loop"])
 def test_saddle_matvec_is_the_dense_system(operator, rng):
     """The matrix-free product that GMRES uses (one single-layer product per iteration) is
@@ -125,9 +152,9 @@ def test_saddle_matvec_is_the_dense_system(operator, rng):
 
 def test_a_snapshot_rebuilds_the_same_factorisations_in_the_same_state():
     """A checkpoint keeps the geometry of each factorisation, not its factors: restore
-    rebuilds every usable one from the system at that geometry and step size, with its age
-    and iteration count, skips retired ones, and the rebuilt policy makes the same choices
-    (here: reuse, then retirement at the same solve) as the original."""
+    rebuilds every usable one from the system at that geometry and step size, with its age,
+    charged iterations and baseline, skips retired ones, and the rebuilt policy makes the
+    same choices (here: reuse, then retirement at the same solve) as the original."""
     made = []
 
     def factorise(system):
@@ -140,11 +167,13 @@ def test_a_snapshot_rebuilds_the_same_factorisations_in_the_same_state():
     pre = policy()
     X1, X2 = np.full((10, 3), 1.0), np.full((10, 3), 2.0)
     pre.preconditioner(_System(), 0.1, X1)
-    pre.record(30)  # 30 of 50
+    pre.record(3)  # the fresh solve: baseline 3
+    pre.preconditioner(_System(), 0.1, X1)
+    pre.record(33)  # 30 of 50
     pre.preconditioner(_System(), 1.0, X2)  # outside the window: a second one
     pre.record(60)  # one solve above max_iterations (40): retired at once
     snap = pre.snapshot()
-    assert snap is not None and snap["precond_meta"].shape == (2, 5)
+    assert snap is not None and snap["precond_meta"].shape == (2, 6)
 
     made.clear()
     built = []
@@ -154,9 +183,9 @@ def test_a_snapshot_rebuilds_the_same_factorisations_in_the_same_state():
     assert len(made) == 1 and restored.factorisations == 0  # rebuilt, not counted as new
     for p in (pre, restored):
         assert not p.preconditioner(_System(), 0.1)[1]  # the kept one is reused
-        p.record(15)  # 45 of 50
+        p.record(18)  # 45 of 50 (beyond the baseline 3)
         assert not p.preconditioner(_System(), 0.1)[1]
-        p.record(10)  # 55: retired
+        p.record(13)  # 55: retired
         assert p.preconditioner(_System(), 0.1)[1]
 
     pre.forget_geometry()  # e.g. edge flips changed the mesh it was built on

@@ -199,3 +199,45 @@ def test_length_repulsion_out_of_range_is_refused(value):
     with pytest.raises(ValueError, match="length repulsion"):
         tangential_smoothing(m, np.asarray(m.points), 0.5, length_equalisation=0.5,
                              length_repulsion=value)
+
+
+def _fitted_ellipsoid_residual(P: np.ndarray) -> float:
+    """Largest |Σ c_i x_i² - 1| over the points (M, 3), c fitted by least squares: 0 for
+    points on one axis-aligned ellipsoid about the origin."""
+    A = P**2
+    c = np.linalg.lstsq(A, np.ones(len(P)), rcond=None)[0]
+    return float(np.abs(A @ c - 1.0).max())
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("kind", ["prolate", "oblate"])
+def test_the_initial_spheroid_mesh_is_smoothed_on_the_exact_spheroid(kind, order):
+    """``[shape] smoothing_passes``: the icosahedral mesh mapped onto the v = 0.635 prolate
+    violates the mesh-quality issue's bounds before any step (smallest angle below 15°, edge
+    ratio above 5); after the flips and the spring on the exact spheroid it starts where the
+    issue says the relaxed meshes should (≥ 20°, ratio ≤ 5), every node (edge nodes
+    included) still on one spheroid and the discrete reduced volume still v."""
+    from vesifem.dynamics.prepare import spheroid_mesh
+
+    v = 0.635
+    plain = spheroid_mesh(v, kind, 3, order)
+    smooth = spheroid_mesh(v, kind, 3, order, smoothing_passes=200)
+    q0 = mesh_quality(np.asarray(plain.points), np.asarray(plain.corners))
+    q1 = mesh_quality(np.asarray(smooth.points), np.asarray(smooth.corners))
+    if kind == "prolate":
+        assert q0[0] < 15.0 and q0[1] > 5.0, q0  # the defect it repairs
+    assert q1[0] >= 20.0 and q1[1] <= 5.0, q1
+    assert q1[0] > q0[0] and q1[1] < q0[1]
+    assert smooth.n_points == plain.n_points and smooth.order == order
+    assert _fitted_ellipsoid_residual(np.asarray(smooth.points)) < 1e-10
+    assert measures(smooth.points, smooth.triangles).reduced_volume == pytest.approx(v,
+                                                                                     abs=1e-9)
+
+
+def test_smoothing_passes_are_refused_where_they_cannot_apply():
+    from vesifem.dynamics.scene import Scene, SceneError
+
+    with pytest.raises(SceneError, match="smoothing_passes"):
+        Scene.from_dict({"shape": {"smoothing_passes": -1}})
+    with pytest.raises(SceneError, match="smoothing_passes"):
+        Scene.from_dict({"shape": {"kind": "file", "file": "x.vtu", "smoothing_passes": 10}})

@@ -40,6 +40,8 @@ from vesifem.dynamics.semi_implicit import (
     LaggedFactorisation,
     SaddleSystem,
     dense_lu,
+    factorisation_cost,
+    near_field_cost,
     near_field_lu,
 )
 from vesifem.operators import MassSolver, SurfaceOperator, SurfaceState
@@ -141,8 +143,10 @@ class VesicleModel:
         self.reference_volume: float | None = None
         self.dense_lu_max = int(dense_lu_max)
         self.tension_near_field_min = int(tension_near_field_min)
+        dense = self.bem.n_dofs <= self.dense_lu_max
         self.preconditioner = LaggedFactorisation(
-            factorise=dense_lu if self.bem.n_dofs <= self.dense_lu_max else near_field_lu)
+            factorise=dense_lu if dense else near_field_lu,
+            cost=factorisation_cost if dense else near_field_cost)
 
     # -- pieces --------------------------------------------------------------------------------
     def collocation_points(self, X: np.ndarray) -> np.ndarray:
@@ -339,6 +343,11 @@ class VesicleModel:
                               self.op.bending_hessian(X))
         return system, state, target, (t0, t1, t2)
 
+    def saddle_system(self, X: np.ndarray, wdt: float) -> SaddleSystem:
+        """The semi-implicit saddle system at the geometry X (N, 3) for a step of weight ×
+        size ``wdt`` (what the step's preconditioner factorises)."""
+        return self._saddle_system(np.asarray(X, dtype=np.float64), wdt)[0]
+
     def preconditioner_snapshot(self) -> dict[str, np.ndarray] | None:
         """The lagged factorisations as arrays for a checkpoint, or None (then the run
         invalidates them; :meth:`LaggedFactorisation.snapshot`)."""
@@ -347,7 +356,7 @@ class VesicleModel:
     def restore_preconditioner(self, snapshot: dict[str, np.ndarray]) -> None:
         """Rebuild the lagged factorisations of a checkpoint's snapshot at their geometry."""
         self.preconditioner.restore(
-            snapshot, lambda points, wdt: self._saddle_system(np.asarray(points), wdt)[0])
+            snapshot, self.saddle_system)
 
     def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray, dt: float,
                       points: np.ndarray | None = None,
@@ -356,7 +365,8 @@ class VesicleModel:
         """GMRES on the saddle system, preconditioned by a lagged factorisation.
 
         A kept (stale) factorisation gets a budget of iterations, the price of a new one
-        (:meth:`LaggedFactorisation.budget`: 97 at 642 nodes, 213 at 2562): if it does not
+        (:meth:`LaggedFactorisation.budget`: 97 at 642 nodes with the dense LU, the restart
+        length 40 with the near-field LU, whose price is ≈ 31): if it does not
         converge within them, it is discarded and the solve starts again with a fresh one
         (``spent``: the failed attempt, whose iterations the result includes). Before, a bad
         stale one could take the full 400 iterations before it was dropped (measured: 388 in

@@ -150,20 +150,89 @@ def read_shape_file(scene: Scene, order: int) -> SurfaceMesh:
     return mesh
 
 
+#: The spring of the initial mesh's smoothing (``[shape] smoothing_passes``): the two-sided
+#: length spring of :func:`~vesifem.dynamics.regularize.tangential_smoothing` at ε = 0.9,
+#: ρ = 1, half a step per pass (the pair of tests/test_regularize.py's static check).
+SMOOTHING_SPRING = (0.9, 1.0)  # (length_equalisation, length_repulsion)
+#: Delaunay edge flips every this many passes (:func:`~vesifem.geometry.flips.delaunay_flips`)
+FLIP_EVERY = 10
+#: ... that leave every vertex at least this valence (smoothed_on_ellipsoid: 4 failed)
+FLIP_MIN_VALENCE = 5
+
+
+def smoothed_on_ellipsoid(mesh: SurfaceMesh, axes: np.ndarray, passes: int) -> SurfaceMesh:
+    """A flat mesh of the ellipsoid with semi-axes ``axes`` (3,) after ``passes`` passes of
+    the length spring (:data:`SMOOTHING_SPRING`) with Delaunay edge flips every
+    :data:`FLIP_EVERY` passes, every node moved back onto the exact ellipsoid after each pass:
+    the same nodes, more even edges.
+
+    The icosahedral mesh mapped onto an elongated spheroid keeps the sphere's cells
+    stretched along the long axis: on the v = 0.635 prolate at 642 nodes its smallest angle
+    is 12.4° and its edge ratio 6.5, which the first shear time of a run with flips and
+    smoothing then repairs in a transient (measured, fem-p1, Ca = 0.7 near the wall: edge
+    ratio 6.0 at γ̇t = 0.05, 4.2 at 0.2). 200 passes make it 27.0° / 2.53 (oblate: 17.2° /
+    4.09 → 44.0° / 1.62; at 2562 nodes prolate 12.4° / 7.2 → 25.6° / 2.76, oblate 16.8° /
+    4.5 → 20.1° / 2.36), in ≈ 1 s at 642 nodes and 5 s at 2562. Without the flips the spring
+    cannot even the prolate's tips on the icosahedral connectivity (its smallest angle fell to
+    5° in 400 passes); with flips down to valence 4 it reached 33.6° / 2.12, but the
+    fem-p1-lumped run from that mesh inverted triangles within γ̇t 0.07 (Ca = 0.7, near the
+    wall and in free space), hence :data:`FLIP_MIN_VALENCE` 5.
+    """
+    from vesifem.dynamics.regularize import tangential_smoothing
+    from vesifem.geometry.flips import delaunay_flips
+
+    P = np.asarray(mesh.points, dtype=np.float64)
+    for k in range(passes):
+        if k % FLIP_EVERY == 0:
+            tri, flips = delaunay_flips(P, mesh.triangles, min_valence=FLIP_MIN_VALENCE)
+            if flips:
+                mesh = SurfaceMesh(P, tri)
+        eps, rho = SMOOTHING_SPRING
+        P = _onto_ellipsoid(tangential_smoothing(mesh, P, 0.5, length_equalisation=eps,
+                                                 length_repulsion=rho), axes)
+    return mesh.with_points(P)
+
+
+def _onto_ellipsoid(P: np.ndarray, axes: np.ndarray, steps: int = 4) -> np.ndarray:
+    """Points (M, 3) near the ellipsoid moved onto it along its normal (Newton steps on
+    F = Σ (x_i/a_i)² - 1 along ∇F)."""
+    inv2 = 1.0 / np.asarray(axes, dtype=np.float64) ** 2
+    for _ in range(steps):
+        g = 2.0 * P * inv2
+        F = (P * P * inv2).sum(axis=1) - 1.0
+        P = P - (F / (g * g).sum(axis=1))[:, None] * g
+    return P
+
+
 def spheroid_mesh(v: float, kind: str, level: int, order: int, tol: float = 1e-10,
-                  max_iterations: int = 20) -> SurfaceMesh:
+                  max_iterations: int = 20, smoothing_passes: int = 0) -> SurfaceMesh:
     """The scenes' spheroid mesh (icosahedral, ``10·4^level + 2`` nodes) whose *discrete*
     reduced volume is ``v``: the spheroid's axis ratio is corrected by a secant iteration
     (an inscribed mesh of the exact v = 0.635 spheroid has v = 0.634 at 642 nodes, and
     t_tr and Ca_c are sensitive to v). The oblate spheroid lies flat on the wall (short axis
-    along y), the prolate one has its long axis along the flow (x).
+    along y), the prolate one has its long axis along the flow (x). ``smoothing_passes`` > 0
+    evens the flat mesh's edges on the exact spheroid first (:func:`smoothed_on_ellipsoid`;
+    6-node meshes get their edge nodes after it).
     """
     from vesifem.analysis.bending import ellipsoid_meshes
+    from vesifem.geometry.shapes import project_to_ellipsoid, to_order2
+
+    def axes_for(vv: float) -> np.ndarray:
+        a, _, c = spheroid_for_reduced_volume(vv, kind)
+        return np.array([a, c, a]) if kind == "oblate" else np.array([c, a, a])
+
+    coarse = level - (1 if order == 2 else 0)
+    smooth: SurfaceMesh | None = None
+    if smoothing_passes > 0:  # smoothed once; the secant then stretches it along the axes
+        smooth = smoothed_on_ellipsoid(ellipsoid_meshes(axes_for(v), coarse, 1), axes_for(v),
+                                       smoothing_passes)
 
     def mesh_for(vv: float) -> SurfaceMesh:
-        a, _, c = spheroid_for_reduced_volume(vv, kind)
-        axes = np.array([a, c, a]) if kind == "oblate" else np.array([c, a, a])
-        return ellipsoid_meshes(axes, level - (1 if order == 2 else 0), order)
+        axes = axes_for(vv)
+        if smooth is None:
+            return ellipsoid_meshes(axes, coarse, order)
+        m = smooth.with_points(np.asarray(smooth.points) * (axes / axes_for(v)))
+        return to_order2(m, lambda p: project_to_ellipsoid(p, axes)) if order == 2 else m
 
     def discrete_v(m: SurfaceMesh) -> float:
         return measures(m.points, m.triangles).reduced_volume
@@ -189,7 +258,8 @@ def initial_mesh(scene: Scene) -> SurfaceMesh:
     if sh.kind == "file":
         mesh = read_shape_file(scene, order)
     else:
-        mesh = spheroid_mesh(sh.reduced_volume, sh.kind, sh.level, order)
+        mesh = spheroid_mesh(sh.reduced_volume, sh.kind, sh.level, order,
+                             smoothing_passes=sh.smoothing_passes)
     s = measures(mesh.points, mesh.triangles)
     mesh = mesh.with_points((np.asarray(mesh.points) - s.centroid) / s.r0)
     if sh.perturbation:

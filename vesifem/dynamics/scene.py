@@ -8,6 +8,10 @@ Example (demos/scenes/wall_shear.toml)::
     level = 3                # icosahedral mesh: 10·4^level + 2 nodes
     relax_time = 2.0         # Ca = 0 relaxation before the flow starts (simulation time)
     perturbation = 0.0       # initial elongation along x, area and volume kept (0.04 = 4 %)
+    smoothing_passes = 0     # even the spheroid mesh's edges on the exact spheroid first
+                             # (passes of the length spring, flips every 10; 200: the
+                             # prolate v = 0.635 at 642 nodes from 12.4° / edge ratio 6.5
+                             # to 27.0° / 2.5; vesifem.dynamics.prepare)
 
     [model]
     operator = "loop"        # "loop", "fem-p1", "fem-p1-lumped", "fem-p2"
@@ -109,6 +113,7 @@ class ShapeSpec:
     relax_time: float = 0.0
     relax_dt: float = 0.01
     perturbation: float = 0.0
+    smoothing_passes: int = 0
 
 
 @dataclass
@@ -263,6 +268,11 @@ class Scene:
             raise SceneError("[shape] relax_time must be >= 0 and relax_dt > 0")
         if not -0.5 < s.perturbation < 0.5:
             raise SceneError(f"[shape] perturbation must lie in (-0.5, 0.5), got {s.perturbation}")
+        if s.smoothing_passes < 0:
+            raise SceneError(f"[shape] smoothing_passes must be >= 0, got {s.smoothing_passes}")
+        if s.smoothing_passes and s.kind == "file":
+            raise SceneError("[shape] smoothing_passes smooths the spheroid meshes on the exact "
+                             "spheroid; kind = 'file' has none (smooth the file's mesh instead)")
         if m.operator not in available_operators():
             raise SceneError(f"[model] operator must be one of {available_operators()}, got "
                              f"{m.operator!r}")

@@ -228,6 +228,26 @@ def factorisation_cost(size: int) -> float:
     return 1.1 * float(size) ** 0.57
 
 
+def near_field_cost(size: int) -> float:
+    """Price of one :func:`near_field_lu` factorisation of a (size)² saddle system in GMRES
+    iterations (as :func:`factorisation_cost` for :func:`dense_lu`).
+
+    An empirical model, 98 size^-0.154, the least-squares power law through four
+    measurements on one core (``benchmarks/bench_refactor.py --prices``, table
+    ``bench_refactor_prices.csv``; the set-up of :func:`factorisation_cost`, with the
+    ``auto`` single-layer backend of each size; an iteration timed as one preconditioner
+    solve and one matvec, medians): 32.6 iterations at 162 nodes (size 649), 30.0 at 642
+    (2569), 31.3 at 2562 (10249), 15.8 at 10242 (40969, the corrected backend); the model
+    is within 25 % of each. The sparse factorisation and its solve grow alike with N, so the
+    price stays near 30, where the dense LU's grows from 45 to 217 over the same range:
+    priced as a dense LU, a near-field factorisation at 2562 nodes was kept ≈ 7× too long.
+
+    Args:
+        size: unknowns of the saddle system (3N + n_c).
+    """
+    return 98.0 * float(size) ** -0.154
+
+
 @dataclass
 class _Factorisation:
     solve: Callable[[np.ndarray], np.ndarray] | None  # None: retired, not rebuilt on restore
@@ -235,12 +255,13 @@ class _Factorisation:
     n: int
     cost: float
     age: int = 0
-    iterations: int = 0
+    iterations: int = 0  # charged so far: beyond the baseline
     points: np.ndarray | None = None  # the geometry its system was built at, if restorable
+    baseline: int = 0  # GMRES iterations of its first solve (made fresh)
 
 
 #: the fields of one factorisation in a :meth:`LaggedFactorisation.snapshot`
-_META = ("dt", "n", "cost", "age", "iterations")
+_META = ("dt", "n", "cost", "age", "iterations", "baseline")
 
 
 class LaggedFactorisation:
@@ -259,12 +280,19 @@ class LaggedFactorisation:
 
     When to refactorise is a rent-or-buy choice: a stale factorisation costs GMRES iterations
     that grow as the geometry moves away from it, a new one costs ``cost(size)`` iterations'
-    worth of work (:func:`factorisation_cost`). A factorisation is retired once the GMRES
-    iterations of its solves add up to its price R (for iteration counts that grow linearly
-    with its age this is the cycle length of least total cost; for any counts it costs at
-    most 2 + i_max/R times the best choice in hindsight, i_max the largest single solve:
-    tests/test_refactor_policy.py), after a solve that needed more than ``max_iterations``
-    (the GMRES restart length), after ``refactor_every`` uses, or after :meth:`invalidate`.
+    worth of work (:func:`factorisation_cost`, :func:`near_field_cost`). What staleness costs
+    is the iterations beyond those of the factorisation's first solve, its baseline (made
+    fresh: 1 iteration for the dense LU, ≈ 20 for the near-field LU, which is inexact even
+    when fresh; every choice pays the baseline, so only the excess is rent). A factorisation
+    is retired once the excess iterations of its solves add up to its price R (for an excess
+    that grows linearly with its age this is the cycle length of least total cost; for any
+    counts it costs at most 2 + i_max/R times the best choice in hindsight, i_max the largest
+    single excess: tests/test_refactor_policy.py), after a solve that needed more than
+    ``max_iterations`` (the GMRES restart length), after ``refactor_every`` uses, or after
+    :meth:`invalidate`. Charging whole solves instead made the near-field LU, whose solves
+    take ≈ 20 iterations at any age, refactorise every second step once priced right
+    (2562 nodes, the paper's set-up, 20 steps: 14 factorisations against 3, GMRES median 23
+    against 25, 2.80 against 2.43 s per step).
 
     A checkpoint keeps the factorisations as the geometry each was built at
     (:meth:`snapshot`, a few N × 3 arrays instead of the (4N)² factors); a resumed run
@@ -337,10 +365,10 @@ class LaggedFactorisation:
             e.points = None
 
     def snapshot(self) -> dict[str, np.ndarray] | None:
-        """The kept factorisations as arrays (``precond_meta`` (k, 5): dt, n, cost, age,
-        iterations; ``precond_points`` (k, N, 3)), or None if one of them cannot be rebuilt.
-        Retired ones are kept as metadata (their place in the list decides which others a new
-        factorisation pushes out)."""
+        """The kept factorisations as arrays (``precond_meta`` (k, 6): dt, n, cost, age,
+        iterations, baseline; ``precond_points`` (k, N, 3)), or None if one of them cannot be
+        rebuilt. Retired ones are kept as metadata (their place in the list decides which
+        others a new factorisation pushes out)."""
         live = [e for e in self._entries if e.age < self.refactor_every]
         if any(e.points is None for e in live):
             return None
@@ -359,11 +387,13 @@ class LaggedFactorisation:
         of). Rebuilt ones do not count in :attr:`factorisations` (made by this object)."""
         entries = []
         for row, points in zip(snapshot["precond_meta"], snapshot["precond_points"]):
-            dt, n, cost, age, iterations = row
+            dt, n, cost, age, iterations = row[:5]
+            baseline = row[5] if row.size > 5 else 0.0  # (older checkpoints: no baseline)
             live = age < self.refactor_every
             solve = self.factorise(build(points, float(dt))) if live else None
             entries.append(_Factorisation(solve, float(dt), int(n), float(cost), int(age),
-                                          int(iterations), np.array(points) if live else None))
+                                          int(iterations), np.array(points) if live else None,
+                                          int(baseline)))
         self._entries = entries
         self._current = None
 
@@ -384,12 +414,15 @@ class LaggedFactorisation:
         self._current = None
 
     def record(self, iterations: int) -> None:
-        """Count one use of the current factorisation and its GMRES iterations; retire it
-        once they have paid for a new one, or if this solve needed too many."""
+        """Count one use of the current factorisation and its GMRES iterations beyond its
+        baseline (its first solve's, which sets it); retire it once they have paid for a new
+        one, or if this solve needed too many."""
         if self._current is None:
             return
         e = self._current
+        if e.age == 0:
+            e.baseline = int(iterations)
         e.age += 1
-        e.iterations += int(iterations)
+        e.iterations += max(0, int(iterations) - e.baseline)
         if e.iterations >= e.cost or iterations > self.max_iterations:
             e.age = self.refactor_every
