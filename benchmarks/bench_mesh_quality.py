@@ -68,7 +68,7 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
              run_missing: bool = True, smoothing: int = 0) -> dict | None:
     """Run, resume or read back one case; its row of the table (None: not finished and
     ``run_missing`` is False)."""
-    from vesifem.dynamics.monitor import mesh_quality
+    from vesifem.dynamics.monitor import SimulationError, mesh_quality
     from vesifem.dynamics.outputs import read_diagnostics
     from vesifem.dynamics.prepare import initial_mesh
     from vesifem.dynamics.run import run
@@ -83,12 +83,18 @@ def run_case(runs: Path, ca: float, wall: bool, eps: float, rho: float, end: flo
     if not done:
         scene = Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize, operator,
                                            smoothing), name=out.name)
-        run(scene, out=out, resume=(out / "checkpoint.npz").exists(), progress=False)
+        try:
+            run(scene, out=out, resume=(out / "checkpoint.npz").exists(), progress=False)
+        except SimulationError as exc:  # a row with status "failed" (the reason in the log)
+            print(f"{out.name}: {exc}", flush=True)
     mesh0 = initial_mesh(Scene.from_dict(scene_dict(ca, wall, eps, rho, end, regularize,
                                                     operator, smoothing)))
     angle0, ratio0 = mesh_quality(np.asarray(mesh0.points), np.asarray(mesh0.corners))
     s = json.loads(summary.read_text())
     d = read_diagnostics(out / "diagnostics.csv")
+    if d["t"].size == 0:
+        return dict(operator=operator, ca=ca, wall=wall, smoothing_passes=smoothing,
+                    status=s["status"], t_final=0.0)
     ratio = d["edge_ratio"]
     return dict(operator=operator, ca=ca, wall=wall, length_equalisation=eps, length_repulsion=rho,
                 regularize=regularize, smoothing_passes=smoothing,
@@ -128,7 +134,7 @@ def main(runs: Path, springs: list[str], cas: list[float], end: float,
                     rows.append(row)
     OUT.mkdir(exist_ok=True)
     with open(OUT / table, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         w.writerows(rows)
 

@@ -4,6 +4,7 @@ semi-implicit steps; each test names what it checks and what was measured."""
 import numpy as np
 import pytest
 
+from vesifem.dynamics.monitor import mesh_quality
 from vesifem.dynamics.run import run
 from vesifem.dynamics.scene import Scene
 
@@ -140,11 +141,11 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
 
 
 def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
-                   regularize=2.0):
+                   regularize=2.0, smoothing_passes=0):
     """The prolate v = 0.635 tank-treading scene (``dt_max`` 0.25, lowered to the
     smoothing's limit 0.5/regularize; benchmarks/bench_mesh_quality.py runs the same)."""
     return scene(shape={"kind": "prolate", "level": level, "relax_time": 0.2,
-                        "relax_dt": 0.02},
+                        "relax_dt": 0.02, "smoothing_passes": smoothing_passes},
                  model={"wall": wall, "height": 1.1, "ca": ca, "flip_angle": flip_angle,
                         "volume_constraint": True, "regularize": regularize,
                         "length_equalisation": length_equalisation},
@@ -157,21 +158,27 @@ def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
 @pytest.mark.parametrize("ca", [0.7, 2.0, 10.0])
 def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     """Mesh quality over γ̇t = 40 of tank-treading (v = 0.635 prolate, 642 nodes,
-    fem-p1-lumped, flip_angle = 20, the two-sided length-equalising spring
-    length_equalisation = 0.7, length_repulsion = 1, regularize = 3): the issue's targets,
-    smallest angle >= 15° and largest edge ratio <= 5 at every row, area and volume kept.
+    fem-p1-lumped, the initial mesh smoothed on the exact spheroid by smoothing_passes = 200,
+    flip_angle = 20, the two-sided length-equalising spring length_equalisation = 0.7,
+    length_repulsion = 1, regularize = 3): the issue's targets, smallest angle >= 15° and
+    largest edge ratio <= 5 in the initial mesh and at every row, area and volume kept.
     Without flips the same set-up falls to 4.7° and edge ratio 14 by γ̇t = 10 (measured).
 
-    Measured (2026-12-19, benchmarks/bench_mesh_quality.py, the same scenes; smallest angle
-    / largest ratio): Ca = 0.7 wall 20.2° / 4.02, free space 20.0° / 3.61; Ca = 2 wall
-    20.3° / 4.10, free space 20.3° / 4.07; Ca = 10 wall 20.0° / 4.96, free space 20.0° / 4.59
-    (2026-12-18, before the P1 adaptive radius 1.0 and the stale-factorisation budget: the
-    same to ±0.55° and ±0.05).
-    At Ca = 2 and 10 the largest ratio is a transient at γ̇t 3.5-4.5 (after γ̇t 10 at most
-    4.12); the margin is small at Ca = 10 near the wall. Before, with the one-sided spring
-    (length_repulsion = 0, regularize = 2): 16.0-18.8° / 5.68-6.77; the umbrella alone:
-    8.04 (Ca = 2 free)."""
-    sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0)
+    Measured (2026-12-19, benchmarks/bench_mesh_quality.py --smoothing-passes 200, the same
+    scenes; smallest angle / largest ratio): initial 27.0° / 2.53; Ca = 0.7 wall 20.1° /
+    4.14, free space 19.7° / 3.47; Ca = 2 wall 20.1° / 3.68, free space 20.0° / 3.90; Ca = 10
+    wall 20.2° / 3.58, free space 20.0° / 3.82. From the unsmoothed icosahedral mesh (12.4° /
+    6.5 before the first step, which the rows, from γ̇t = 0.5 on, did not show): 20.0-20.3° /
+    3.61-4.96, the largest a transient at γ̇t 3.5-4.5 at Ca = 10 near the wall. Before, with
+    the one-sided spring (length_repulsion = 0, regularize = 2): 16.0-18.8° / 5.68-6.77; the
+    umbrella alone: 8.04 (Ca = 2 free)."""
+    from vesifem.dynamics.prepare import initial_mesh
+
+    sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0,
+                        smoothing_passes=200)
+    m0 = initial_mesh(sc)
+    angle0, ratio0 = mesh_quality(np.asarray(m0.points), np.asarray(m0.corners))
+    assert angle0 >= 15.0 and ratio0 <= 5.0, (angle0, ratio0)
     res = run(sc, out=tmp_path, progress=False)
     d = res.diagnostics
     assert res.summary["status"] == "completed"
