@@ -233,11 +233,3 @@ def test_the_initial_spheroid_mesh_is_smoothed_on_the_exact_spheroid(kind, order
     assert measures(smooth.points, smooth.triangles).reduced_volume == pytest.approx(v,
                                                                                      abs=1e-9)
 
-
-def test_smoothing_passes_are_refused_where_they_cannot_apply():
-    from vesifem.dynamics.scene import Scene, SceneError
-
-    with pytest.raises(SceneError, match="smoothing_passes"):
-        Scene.from_dict({"shape": {"smoothing_passes": -1}})
-    with pytest.raises(SceneError, match="smoothing_passes"):
-        Scene.from_dict({"shape": {"kind": "file", "file": "x.vtu", "smoothing_passes": 10}})

@@ -109,6 +109,21 @@ def test_scene_validation_covers_every_float():
                     Scene.from_dict({sec: {f.name: float("nan")}})
 
 
+def test_smoothing_passes_are_refused_where_they_cannot_apply():
+    with pytest.raises(SceneError, match="smoothing_passes"):
+        Scene.from_dict({"shape": {"smoothing_passes": -1}})
+    with pytest.raises(SceneError, match="smoothing_passes"):
+        Scene.from_dict({"shape": {"kind": "file", "file": "x.vtu", "smoothing_passes": 10}})
+
+
+@pytest.mark.parametrize("key,value", [("smoothing_passes", 2.5), ("smoothing_passes", True),
+                                       ("level", 2.5)])
+def test_an_integer_scene_key_refuses_what_it_would_truncate(key, value):
+    with pytest.raises(SceneError, match=key):
+        Scene.from_dict({"shape": {key: value}})
+    assert Scene.from_dict({"shape": {key: 3.0}}).shape.__dict__[key] == 3
+
+
 def test_smoothing_fraction_beyond_one_half_is_refused():
     with pytest.raises(SceneError, match="regularize"):
         Scene.from_dict({"model": {"regularize": 20.0}, "time": {"dt": 0.05}})

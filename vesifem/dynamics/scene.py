@@ -116,6 +116,17 @@ class ShapeSpec:
     smoothing_passes: int = 0
 
 
+def _converted(default: Any, value: Any) -> Any:
+    """A scene value as the type of its field's default; an integer field takes integral
+    numbers only (``level = 2.5`` or ``true`` would otherwise be truncated to 2 or 1)."""
+    if isinstance(default, bool):
+        return bool(value)
+    if isinstance(default, int) and (isinstance(value, bool) or (
+            isinstance(value, float) and not value.is_integer())):
+        raise ValueError("an integer is needed")
+    return type(default)(value)
+
+
 @dataclass
 class ModelSpec:
     operator: str = "loop"
@@ -210,7 +221,7 @@ class Scene:
             for k, v in sub.items():
                 default = getattr(typ(), k)
                 try:
-                    conv[k] = type(default)(v) if not isinstance(default, bool) else bool(v)
+                    conv[k] = _converted(default, v)
                 except (TypeError, ValueError) as exc:
                     raise SceneError(f"[{sec}] {k} = {v!r}: {exc}") from None
             kwargs[sec] = typ(**conv)
