@@ -133,42 +133,33 @@ def price_case(level: int, dt: float) -> dict:
     return row
 
 
-def prices(levels, dt):
+def _rows(cases: list[list[str]], table: str) -> None:
+    """Run each case (its ``sys.argv`` tail) in a subprocess on one thread; write the rows
+    to benchmarks/output/``table`` as they come."""
     from vesifem.io.tables import write_csv
 
+    OUT.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+               MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
     rows = []
-    for level in levels:
-        r = subprocess.run([sys.executable, __file__, "--price", str(level), str(dt)],
-                           capture_output=True, text=True, env=_one_thread())
+    for args in cases:
+        r = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True,
+                           env=env)
         if r.returncode != 0:
             print(r.stderr[-2000:])
             continue
         rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
-        write_csv(OUT / "bench_refactor_prices.csv", rows)
+        write_csv(OUT / table, rows)
 
 
-def _one_thread() -> dict:
-    return dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
-                MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+def prices(levels, dt):
+    _rows([["--price", str(level), str(dt)] for level in levels], "bench_refactor_prices.csv")
 
 
 def main(levels, steps, dt):
-    from vesifem.io.tables import write_csv
-
-    OUT.mkdir(parents=True, exist_ok=True)
-    env = _one_thread()
-    rows = []
-    for level in levels:
-        for policy in POLICIES:
-            r = subprocess.run([sys.executable, __file__, "--case", str(level), str(steps),
-                                policy, str(dt)], capture_output=True, text=True, env=env)
-            if r.returncode != 0:
-                print(r.stderr[-2000:])
-                continue
-            rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
-            print(json.dumps(rows[-1]), flush=True)
-            write_csv(OUT / "bench_refactor.csv", rows)
+    _rows([["--case", str(level), str(steps), policy, str(dt)]
+           for level in levels for policy in POLICIES], "bench_refactor.csv")
 
 
 if __name__ == "__main__":
