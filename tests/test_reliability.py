@@ -121,7 +121,7 @@ def test_smoothing_passes_are_refused_where_they_cannot_apply():
 def test_an_integer_scene_key_refuses_what_it_would_truncate(key, value):
     with pytest.raises(SceneError, match=key):
         Scene.from_dict({"shape": {key: value}})
-    assert Scene.from_dict({"shape": {key: 3.0}}).shape.__dict__[key] == 3
+    assert getattr(Scene.from_dict({"shape": {key: 3.0}}).shape, key) == 3
 
 
 def test_smoothing_fraction_beyond_one_half_is_refused():
