@@ -91,7 +91,7 @@ def test_flips_refuse_a_ridge_and_curved_meshes():
 # -- runs ------------------------------------------------------------------------------------
 
 
-def _tank_treading(flip_angle, end, relax_time=0.2, **stop):
+def _tank_treading(flip_angle, end, relax_time=0.2, time=None, **stop):
     from vesifem.dynamics.scene import Scene
 
     return Scene.from_dict({
@@ -101,7 +101,7 @@ def _tank_treading(flip_angle, end, relax_time=0.2, **stop):
                   "flip_angle": flip_angle, "area_relaxation": 10.0,
                   "volume_constraint": True, "area_correction": True,
                   "volume_correction": True},
-        "time": {"integrator": "semi-implicit", "dt": 0.1, "end": end},
+        "time": {"integrator": "semi-implicit", "dt": 0.1, "end": end, **(time or {})},
         "output": {"every": 0.5, "checkpoint_every": 1.0, "vtu": False, "plots": False},
         "stop": stop}, name="tank")
 
@@ -157,3 +157,61 @@ def test_flips_are_refused_where_the_operator_cannot_be_rebuilt(operator):
 
     with pytest.raises(SceneError, match="flip_angle"):
         Scene.from_dict({"model": {"operator": operator, "flip_angle": 20.0}})
+
+
+def test_a_multistep_history_is_restarted_across_flips():
+    """Edge flips change the discrete operators at the same points: across that change the
+    SBDF2 history's estimate falls only like dt (the predictor belongs to the old right-hand
+    side), the restarted one (Richardson start-up, first-order local error) like dt². 162
+    nodes of the v = 0.75 oblate sheared by x += 0.6 y (non-Delaunay), three SBDF2 steps on
+    the old connectivity, then one step on the flipped one at dt = 6.25e-5 ... 3.9e-6."""
+    from conftest import fit_order
+
+    from vesifem.analysis.bending import ellipsoid_meshes
+    from vesifem.dynamics.integrators import StepOptions, integrator, restart_history
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.state import VesicleState
+    from vesifem.geometry import spheroid_for_reduced_volume
+    from vesifem.operators import make_operator
+
+    a, _, c = spheroid_for_reduced_volume(0.75, "oblate")
+    m = ellipsoid_meshes([a, c, a], 2)
+    P = np.asarray(m.points) + 0.6 * np.asarray(m.points)[:, [1]] * [1.0, 0.0, 0.0]
+    flipped, n = delaunay_flips(P, np.asarray(m.triangles))
+    assert n > 0
+    old = VesicleModel(make_operator("fem-p1-lumped", SurfaceMesh(P, np.asarray(m.triangles))))
+    new = VesicleModel(make_operator("fem-p1-lumped", SurfaceMesh(P, flipped)))
+    sbdf2, options = integrator("semi-implicit-2"), StepOptions()
+    state = VesicleState(P, np.zeros(len(P)))
+    for _ in range(3):
+        state, _ = sbdf2.step_with_error(old, state, 1e-3, options)
+    assert len(state.past) == 2 and restart_history(state).past == ()
+    dts = [6.25e-5 / 4**k for k in range(3)]
+    kept = [sbdf2.step_with_error(new, state, dt, options)[1].error_estimate for dt in dts]
+    restarted = [sbdf2.step_with_error(new, restart_history(state), dt, options)[1]
+                 .error_estimate for dt in dts]
+    assert fit_order(dts, kept) == pytest.approx(1.0, abs=0.2), kept
+    assert fit_order(dts, restarted) == pytest.approx(2.0, abs=0.2), restarted
+    assert all(r < k for r, k in zip(restarted, kept))
+
+
+def test_a_flipping_run_restarts_its_history_at_every_flip(tmp_path, monkeypatch):
+    """The run restarts the semi-implicit-2 history after every accepted step that flipped
+    edges (162-node tank-treading, adaptive, flips below 20° from the first step)."""
+    import importlib
+
+    # the package exports the function run under the module's name
+    run_module = importlib.import_module("vesifem.dynamics.run")
+    seen = []
+    real = run_module.restart_history
+
+    def spy(state):
+        seen.append(len(state.past))
+        return real(state)
+
+    monkeypatch.setattr(run_module, "restart_history", spy)
+    scene = _tank_treading(20.0, 1.5, time={"integrator": "semi-implicit-2", "adaptive": True,
+                                            "tol": 1e-3, "dt": 0.05, "dt_max": 0.25})
+    res = run_module.run(scene, out=tmp_path, progress=False)
+    assert res.summary["edge_flips"] > 0 and len(seen) > 0
+    assert max(seen) == 2  # a full history was dropped at least once

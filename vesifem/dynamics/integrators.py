@@ -261,6 +261,27 @@ class SBDF2(Integrator):
         return VesicleState(X, f.tension, state.t + dt, state.step + 1, past), info
 
 
+def restart_history(state: VesicleState) -> VesicleState:
+    """The state without its multistep history: the next :class:`SBDF2` step is a start-up
+    step (the one-step Richardson scheme with its own error estimate).
+
+    For a change of the discrete right-hand side that the history does not know, i.e. edge
+    flips (new operators at the same points): a multistep formula assumes one smooth solution
+    through its history, and across a discontinuity of the right-hand side the textbook
+    remedy is a restart. Kept across the flips, the history makes the BDF2 step and its
+    quadratic predictor treat the new operators' fast transient (the mesh-scale modes relaxing
+    to the new connectivity) as an error that shrinks only like dt: measured at v = 0.70,
+    Ca = 0.155, tol 6.25e-5 (642 nodes), 503 flips at γ̇t 8.937 and the next attempts'
+    estimates 4.8e-4 ... 1.1e-4 from γ̇Δt 4.4e-3 down to 1.2e-5 (the dt-min fault; read as a
+    transient of ≈ 2.6e-3 R0 relaxing within ≈ 5e-5 γ̇t); restarted, the start-up step was
+    accepted at γ̇Δt 1.3e-5 and the step was back at 2.7e-3 by γ̇t 9.3. The transient's time
+    scale is the bending time of the mesh scale, ∝ η h³/κ, so in γ̇t it shrinks with Ca: at
+    v = 0.725, Ca = 0.0396, tol 2.5e-4 the restarted run needed accepted steps down to
+    γ̇Δt 6.5e-6 (hence the default ``[time] dt_min``). One-step schemes have no history: the
+    state is returned as it is."""
+    return state.replace(past=())
+
+
 _REGISTRY: dict[str, Integrator] = {i.name: i for i in (Euler(), Heun(), Trapezoidal(),
                                                        SemiImplicit(), SBDF2())}
 INTEGRATORS = tuple(_REGISTRY)

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from vesifem.dynamics.integrators import StepInfo
+from vesifem.dynamics.integrators import StepInfo, restart_history
 from vesifem.dynamics.model import VelocityField, VesicleModel
 from vesifem.dynamics.monitor import (
     Interrupted,
@@ -373,6 +373,9 @@ class _Run:
             self.make_stepper()
             self.model.reference_area = reference_area
             self.model.preconditioner = lagged
+            # the flips changed the discrete operators, the right-hand side of the ODE: a
+            # multistep scheme restarts from its one-step start-up (restart_history)
+            self.state = restart_history(self.state)
         self.timing["remesh"] += time.perf_counter() - t0
 
     def flips_changed(self) -> bool:

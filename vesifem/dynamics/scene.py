@@ -43,7 +43,9 @@ Example (demos/scenes/wall_shear.toml)::
     end = 12.0               # end time, same units
     adaptive = true          # step size from a local error estimate (step doubling)
     tol = 1e-3               # local error per step (max nodal displacement, R0 units)
-    dt_min = 1e-5            # a step below this (reported units) is a fault ("dt-min")
+    dt_min = 1e-7            # a step below this (reported units) is a fault ("dt-min");
+                             # the transient after edge flips needs ∝ Ca h³ (6.5e-6 measured
+                             # at Ca = 0.04 on 642 nodes)
     dt_max = 0.5
 
     [output]
@@ -155,7 +157,7 @@ class TimeSpec:
     trap_maxiter: int = 30
     adaptive: bool = False
     tol: float = 1e-3
-    dt_min: float = 1e-5
+    dt_min: float = 1e-7
     dt_max: float = 0.5
 
 
