@@ -79,6 +79,19 @@ def test_a_quad_flips_to_its_short_diagonal_only():
     assert n2 == 0 and np.array_equal(again, new)
 
 
+def test_frozen_edges_are_not_flipped():
+    """The rhombus of the test above with its long diagonal frozen keeps it; new_edges names
+    the diagonal that the flip made."""
+    from vesifem.geometry.flips import new_edges
+
+    P = np.array([[-2.0, 0, 0], [2.0, 0, 0], [0, 0.5, 0], [0, -0.5, 0]])
+    tri = np.array([[0, 1, 2], [1, 0, 3]])
+    kept, n = delaunay_flips(P, tri, min_valence=0, frozen=np.array([[1, 0]]))
+    assert n == 0 and np.array_equal(kept, tri)
+    flipped, n = delaunay_flips(P, tri, min_valence=0, frozen=np.zeros((0, 2), dtype=int))
+    assert n == 1 and np.array_equal(new_edges(tri, flipped), [[2, 3]])
+
+
 def test_flips_refuse_a_ridge_and_curved_meshes():
     # the same rhombus folded along the long diagonal by 90°: not flipped (a ridge)
     P = np.array([[-2.0, 0, 0], [2.0, 0, 0], [0, 0.5, 0], [0, 0, 0.5]])
@@ -215,3 +228,45 @@ def test_a_flipping_run_restarts_its_history_at_every_flip(tmp_path, monkeypatch
     res = run_module.run(scene, out=tmp_path, progress=False)
     assert res.summary["edge_flips"] > 0 and len(seen) > 0
     assert max(seen) == 2  # a full history was dropped at least once
+
+
+def test_a_flipping_run_leaves_the_edges_its_recent_flips_made(tmp_path, monkeypatch):
+    """Each flip attempt of a run gets as frozen edges made by its earlier flips (flips on a
+    curved mesh can cycle) and leaves them; the frozen set is checkpointed, so a run resumed
+    after flips makes the same ones. 162-node tank-treading to γ̇t = 1.5 in steps of 0.02
+    (below FROZEN_SPAN), flips below 20°."""
+    import importlib
+
+    from vesifem.dynamics.outputs import load_checkpoint
+    from vesifem.geometry.flips import edges, new_edges
+
+    run_module = importlib.import_module("vesifem.dynamics.run")
+    calls = []
+    real = run_module.delaunay_flips
+
+    def spy(P, triangles, frozen):
+        tri, n = real(P, triangles, frozen=frozen)
+        calls.append((np.array(triangles), tri, n, np.array(frozen)))
+        return tri, n
+
+    monkeypatch.setattr(run_module, "delaunay_flips", spy)
+    fine = {"dt": 0.02}
+    res = run_module.run(_tank_treading(20.0, 1.5, time=fine), out=tmp_path / "a",
+                         progress=False)
+    assert res.summary["edge_flips"] > 0
+    made: set = set()
+    frozen_calls = 0
+    for before, after, n, frozen in calls:
+        f = {tuple(e) for e in frozen.tolist()}
+        assert f <= made and f <= edges(after)
+        frozen_calls += bool(f)
+        made |= {tuple(e) for e in new_edges(before, after).tolist()}
+    assert frozen_calls > 0
+    full = len(calls)
+    calls.clear()
+    run_module.run(_tank_treading(20.0, 1.0, time=fine), out=tmp_path / "b", progress=False)
+    run_module.run(_tank_treading(20.0, 1.5, time=fine), out=tmp_path / "b", resume=True,
+                   progress=False)
+    assert len(calls) == full
+    assert np.array_equal(load_checkpoint(tmp_path / "a" / "checkpoint.npz")[0].points,
+                          load_checkpoint(tmp_path / "b" / "checkpoint.npz")[0].points)

@@ -85,17 +85,23 @@ class History:
     dt_next: float = float("nan")
     rejected: float = 0.0
     wall_seconds: float = 0.0  # of the run, all its processes, when the checkpoint was written
+    frozen_since: float = float("nan")  # when the frozen edges' first flips were made (reported)
 
 
 def save_checkpoint(path: Path, state: VesicleState, history: History,
                     triangles: np.ndarray | None = None,
-                    preconditioner: dict[str, np.ndarray] | None = None) -> None:
+                    preconditioner: dict[str, np.ndarray] | None = None,
+                    frozen_edges: np.ndarray | None = None) -> None:
     """Write the state and history; ``triangles``: the mesh's connectivity where edge flips
     changed it (None: the run's initial mesh); ``preconditioner``: the lagged factorisations'
-    snapshot (:meth:`~vesifem.dynamics.semi_implicit.LaggedFactorisation.snapshot`), if any."""
+    snapshot (:meth:`~vesifem.dynamics.semi_implicit.LaggedFactorisation.snapshot`), if any;
+    ``frozen_edges``: (K, 2) the edges that recent edge flips made, which the next ones
+    leave (:func:`vesifem.geometry.flips.delaunay_flips`)."""
     buf = io.BytesIO()
     n = state.points.shape
     extra = {} if triangles is None else {"triangles": np.asarray(triangles, dtype=np.int64)}
+    if frozen_edges is not None and len(frozen_edges):
+        extra["frozen_edges"] = np.asarray(frozen_edges, dtype=np.int64).reshape(-1, 2)
     extra.update(preconditioner or {})
     np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
              past_t=np.array([t for t, _ in state.past], dtype=np.float64),
@@ -108,6 +114,14 @@ def load_triangles(path: Path) -> np.ndarray | None:
     """The connectivity a checkpoint was written with, if edge flips had changed it."""
     with np.load(path, allow_pickle=False) as ck:
         return np.array(ck["triangles"]) if "triangles" in ck.files else None
+
+
+def load_frozen_edges(path: Path) -> np.ndarray:
+    """(K, 2) the edges that a checkpoint's recent edge flips made (none: (0, 2))."""
+    with np.load(path, allow_pickle=False) as ck:
+        if "frozen_edges" not in ck.files:
+            return np.zeros((0, 2), dtype=np.int64)
+        return np.array(ck["frozen_edges"], dtype=np.int64)
 
 
 def load_preconditioner(path: Path) -> dict[str, np.ndarray] | None:

@@ -53,6 +53,7 @@ from vesifem.dynamics.outputs import (
     Writer,
     atomic_write,
     load_checkpoint,
+    load_frozen_edges,
     load_preconditioner,
     load_triangles,
     provenance,
@@ -74,7 +75,7 @@ from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
 from vesifem.dynamics.stepper import Attempt, Corrections, StepControl, Stepper, advance_adaptive
 from vesifem.geometry import measures
-from vesifem.geometry.flips import delaunay_flips
+from vesifem.geometry.flips import delaunay_flips, new_edges
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.io.tables import read_csv
 from vesifem.operators import SurfaceOperator, make_operator
@@ -83,6 +84,12 @@ __all__ = ["COLUMNS", "Result", "SimulationError", "initial_mesh", "mesh_quality
            "read_diagnostics", "run", "transition_time"]
 
 logger = logging.getLogger(__name__)
+
+#: how long (reported units) an edge that flips made stays frozen at most (_Run.flip_edges):
+#: cycling flips undo each other at (nearly) the same points, while a mesh being repaired
+#: may need an edge flipped again as it moves (with 0.5, the 162-node tank-treading test's
+#: smallest angle fell to 14.5° at γ̇t 0.5, below its 15° bound)
+FROZEN_SPAN = 0.05
 
 
 @dataclass
@@ -255,6 +262,7 @@ class _Run:
         self.timing = {"bending": 0.0, "bem": 0.0, "tension": 0.0, "io": 0.0, "remesh": 0.0}
         self.initial_triangles = mesh.triangles
         self.flips = 0  # edge flips made by this process
+        self.frozen_edges = np.zeros((0, 2), dtype=np.int64)  # made by recent flips
         self.krylov_iterations = 0  # GMRES iterations of this process's accepted steps
         self.writer: Writer | None = None
         self.pending_frame: tuple[int, float, np.ndarray] | None = None
@@ -279,6 +287,7 @@ class _Run:
             tri = load_triangles(ckpt)
             if tri is not None:  # edge flips had changed the connectivity
                 self.rebuild(tri, self.state)
+            self.frozen_edges = load_frozen_edges(ckpt)
             self.summary["resumed_from_step"] = self.state.step
             # a process killed after its last checkpoint wrote no summary: the checkpoint
             # then holds the later total (what it ran after that checkpoint is lost)
@@ -351,15 +360,35 @@ class _Run:
     def flip_edges(self) -> None:
         """Edge flips after an accepted step whose smallest angle is below ``[model]
         flip_angle`` (:mod:`vesifem.geometry.flips`); the area and volume are then restored
-        as after a step, and the operator and model rebuilt."""
+        as after a step, the operator and model rebuilt and the multistep history restarted.
+
+        An edge that flips made is not flipped again while the smallest angle stays below
+        ``flip_angle``, for at most :data:`FROZEN_SPAN` (reported units; ``frozen_edges``
+        and ``History.frozen_since``, checkpointed): on the curved mesh flips can cycle,
+        each one a Delaunay improvement of its own pair of triangles, and did, after every
+        step, each time restarting the history (measured: v = 0.725, Ca = 0.035, tol 2.5e-4,
+        smallest angle 9.93°, the same two edges flipped back and forth after every step
+        from γ̇t 4.0 on, the steps down to γ̇Δt 3.6e-5; with only the last flips' edges
+        frozen, two such pairs alternated)."""
         limit = self.scene.model.flip_angle
+        if limit <= 0:
+            return
         P = np.asarray(self.state.points)
-        if limit <= 0 or mesh_quality(P, np.asarray(self.mesh.corners))[0] >= limit:
+        t_rep = self.state.t * self.plan.time_scale
+        below = mesh_quality(P, np.asarray(self.mesh.corners))[0] < limit
+        if len(self.frozen_edges) and (not below or t_rep >= self.history.frozen_since
+                                       + FROZEN_SPAN * (1 - 1e-12)):
+            self.frozen_edges = np.zeros((0, 2), dtype=np.int64)
+        if not below:
             return
         t0 = time.perf_counter()
-        tri, n = delaunay_flips(P, self.mesh.triangles)
+        tri, n = delaunay_flips(P, self.mesh.triangles, frozen=self.frozen_edges)
         if n:
             self.flips += n
+            if not len(self.frozen_edges):
+                self.history = replace(self.history, frozen_since=t_rep)
+            self.frozen_edges = np.unique(np.concatenate(
+                [self.frozen_edges, new_edges(self.mesh.triangles, tri)]), axis=0)
             reference_area = self.model.reference_area
             # the saddle LU of the old connectivity has the same unknowns: still a good
             # preconditioner, kept instead of refactorising at every flip
@@ -398,7 +427,8 @@ class _Run:
                                + time.perf_counter() - self.t_start)
         snapshot = self.model.preconditioner_snapshot()
         save_checkpoint(self.out / "checkpoint.npz", self.state, self.history,
-                        self.mesh.triangles if self.flips_changed() else None, snapshot)
+                        self.mesh.triangles if self.flips_changed() else None, snapshot,
+                        self.frozen_edges)
         if snapshot is None:
             self.model.invalidate_preconditioner()
         self.timing["io"] += time.perf_counter() - t0

@@ -4,10 +4,11 @@ A Lagrangian membrane mesh is sheared by the flow: in tank-treading the nodes ci
 the vesicle and its triangles are stretched along the streamlines, although the node density
 stays uniform (the flow is area-preserving, ∇s·v = 0). Flipping the diagonal of a pair of
 triangles whose opposite angles sum to more than π (the Delaunay criterion, applied to the
-flat 3D triangles) undoes that shear: no node moves, so the velocity, the area, the multistep
-history (per node) and the shape at the nodes are untouched; only the piecewise-linear
-interpolation between them changes, by O(h² |κ|) (the volume of the tetrahedron of the four
-nodes: the run restores area and volume afterwards, as after every step).
+flat 3D triangles) undoes that shear: no node moves, so the area and the shape at the nodes
+are untouched; only the piecewise-linear interpolation between them changes, by O(h² |κ|)
+(the volume of the tetrahedron of the four nodes: the run restores area and volume
+afterwards, as after every step), and with it the discrete operators, so the run restarts a
+multistep history there (:func:`vesifem.dynamics.integrators.restart_history`).
 
 A flip of edge (a, b), triangles (a, b, c) and (b, a, d) counter-clockwise from outside, gives
 (a, d, c) and (d, b, c). It is made only if
@@ -40,7 +41,8 @@ def _normal(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float = 1e-3,
                    min_valence: int = 4, max_dihedral_deg: float = 40.0,
-                   max_sweeps: int = 20) -> tuple[np.ndarray, int]:
+                   max_sweeps: int = 20,
+                   frozen: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Flip the edges of a closed, consistently oriented triangulation that violate the
     Delaunay criterion (module docstring).
 
@@ -51,6 +53,9 @@ def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float =
         min_valence: neighbours that each end of a flipped edge keeps at least.
         max_dihedral_deg: largest angle between the two triangles' normals (degrees).
         max_sweeps: passes over the candidate edges at most.
+        frozen: (K, 2) int edges (either order) that are not flipped, e.g. those that the
+            previous flips made (:func:`new_edges`): on a curved mesh a sequence of flips can
+            cycle, each flip a Delaunay improvement of its own pair of triangles.
 
     Returns:
         (the new (T, 3) triangles, the number of flips made).
@@ -69,7 +74,9 @@ def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float =
     cos_max = np.cos(np.radians(max_dihedral_deg))
     limit = np.pi * (1.0 + tolerance)
     flips = 0
-    candidates = {(min(i, j), max(i, j)) for (i, j) in owner}
+    keep = set() if frozen is None else {(min(int(i), int(j)), max(int(i), int(j)))
+                                         for i, j in np.asarray(frozen).reshape(-1, 2)}
+    candidates = {(min(i, j), max(i, j)) for (i, j) in owner} - keep
     for _ in range(max_sweeps):
         changed: set[tuple[int, int]] = set()
         for a, b in sorted(candidates):
@@ -111,5 +118,18 @@ def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float =
                 changed.add((min(u, v), max(u, v)))
         if not changed:
             break
-        candidates = changed
+        candidates = changed - keep
     return tri, flips
+
+
+def edges(triangles: np.ndarray) -> set[tuple[int, int]]:
+    """The undirected edges (i < j) of (T, 3) triangles."""
+    t = np.asarray(triangles)[:, :3]
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    return set(map(tuple, e.tolist()))
+
+
+def new_edges(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """(K, 2) int edges of ``after`` that ``before`` lacks (those that flips made), sorted."""
+    made = sorted(edges(after) - edges(before))
+    return np.array(made, dtype=np.int64).reshape(-1, 2)
