@@ -81,7 +81,7 @@ def test_a_quad_flips_to_its_short_diagonal_only():
 
 def test_frozen_edges_are_not_flipped():
     """The rhombus of the test above with its long diagonal frozen keeps it; new_edges names
-    the diagonal that the flip made."""
+    the diagonal that the flip made (the two edge lists, before and after)."""
     from vesifem.geometry.flips import new_edges
 
     P = np.array([[-2.0, 0, 0], [2.0, 0, 0], [0, 0.5, 0], [0, -0.5, 0]])
@@ -89,7 +89,9 @@ def test_frozen_edges_are_not_flipped():
     kept, n = delaunay_flips(P, tri, min_valence=0, frozen=np.array([[1, 0]]))
     assert n == 0 and np.array_equal(kept, tri)
     flipped, n = delaunay_flips(P, tri, min_valence=0, frozen=np.zeros((0, 2), dtype=int))
-    assert n == 1 and np.array_equal(new_edges(tri, flipped), [[2, 3]])
+    assert n == 1 and {tuple(sorted(t)) for t in flipped} == {(0, 2, 3), (1, 2, 3)}
+    assert np.array_equal(new_edges([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3]],
+                                    [[0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]), [[2, 3]])
 
 
 def test_flips_refuse_a_ridge_and_curved_meshes():
@@ -238,7 +240,7 @@ def test_a_flipping_run_leaves_the_edges_its_recent_flips_made(tmp_path, monkeyp
     import importlib
 
     from vesifem.dynamics.outputs import load_checkpoint
-    from vesifem.geometry.flips import edges, new_edges
+    from vesifem.geometry.flips import new_edges
 
     run_module = importlib.import_module("vesifem.dynamics.run")
     calls = []
@@ -257,10 +259,11 @@ def test_a_flipping_run_leaves_the_edges_its_recent_flips_made(tmp_path, monkeyp
     made: set = set()
     frozen_calls = 0
     for before, after, n, frozen in calls:
+        old, new = (SurfaceMesh(res.state.points, t).topology.edges for t in (before, after))
         f = {tuple(e) for e in frozen.tolist()}
-        assert f <= made and f <= edges(after)
+        assert f <= made and f <= {tuple(e) for e in new.tolist()}
         frozen_calls += bool(f)
-        made |= {tuple(e) for e in new_edges(before, after).tolist()}
+        made |= {tuple(e) for e in new_edges(old, new).tolist()}
     assert frozen_calls > 0
     full = len(calls)
     calls.clear()

@@ -387,8 +387,6 @@ class _Run:
             self.flips += n
             if not len(self.frozen_edges):
                 self.history = replace(self.history, frozen_since=t_rep)
-            self.frozen_edges = np.unique(np.concatenate(
-                [self.frozen_edges, new_edges(self.mesh.triangles, tri)]), axis=0)
             reference_area = self.model.reference_area
             # the saddle LU of the old connectivity has the same unknowns: still a good
             # preconditioner, kept instead of refactorising at every flip
@@ -398,7 +396,10 @@ class _Run:
             if c.area0 is not None or c.volume0 is not None:
                 self.state = self.state.replace(
                     points=project_area_volume(P, tri, c.area0, c.volume0))
+            before = self.mesh.topology.edges
             self.rebuild(tri, self.state)
+            self.frozen_edges = np.unique(np.concatenate(
+                [self.frozen_edges, new_edges(before, self.mesh.topology.edges)]), axis=0)
             self.make_stepper()
             self.model.reference_area = reference_area
             self.model.preconditioner = lagged

@@ -122,14 +122,9 @@ def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float =
     return tri, flips
 
 
-def edges(triangles: np.ndarray) -> set[tuple[int, int]]:
-    """The undirected edges (i < j) of (T, 3) triangles."""
-    t = np.asarray(triangles)[:, :3]
-    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
-    return set(map(tuple, e.tolist()))
-
-
 def new_edges(before: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """(K, 2) int edges of ``after`` that ``before`` lacks (those that flips made), sorted."""
-    made = sorted(edges(after) - edges(before))
+    """(K, 2) int rows of the edge list ``after`` that ``before`` lacks, e.g. the edges that
+    flips made (both (E, 2) sorted vertex pairs, as :attr:`Topology.edges`)."""
+    old = set(map(tuple, np.asarray(before).tolist()))
+    made = [e for e in map(tuple, np.asarray(after).tolist()) if e not in old]
     return np.array(made, dtype=np.int64).reshape(-1, 2)
