@@ -8,9 +8,10 @@ Two tables, each configuration in its own subprocess so that its peak RSS is its
   matrix-free where its matrix would not fit; not at 40962 nodes, where that reference alone
   takes hours) and the peak RSS;
 * ``steps``: the paper's set-up (oblate v = 0.635 at h0 = 1.1, wall shear Ca = 2,
-  fem-p1-lumped, semi-implicit dt = 0.025, one thread as a sweep worker) for ``--steps``
-  steps with ``backend = "auto"``, all set-up (operator, first JIT-cache loads excluded by
-  a warm-up process) amortised: s/step, GMRES iterations per step, factorisations, peak RSS.
+  fem-p1-lumped, semi-implicit dt = 0.025, one thread as a sweep worker, or ``--threads``)
+  for ``--steps`` steps with ``backend = "auto"``, all set-up (operator, first JIT-cache loads
+  excluded by a warm-up process) amortised: s/step, GMRES iterations per step,
+  factorisations, peak RSS.
 
 Also the kernel throughput on one thread (Blake evaluations/s of the scalar function, of the
 vectorised block kernel, of the point-sum kernel matrix and of the whole dense quadrature at
@@ -118,7 +119,10 @@ def step_case(level: int, steps: int, preconditioner: str = "auto",
     from vesifem.bem.backends import resolve_backend
 
     dense_lu = P.shape[0] <= model.dense_lu_max  # (where the backend stores G)
-    return dict(nodes=P.shape[0], backend=resolve_backend(P.shape[0], model.bem_options),
+    import numba
+
+    return dict(nodes=P.shape[0], threads=numba.get_num_threads(),
+                backend=resolve_backend(P.shape[0], model.bem_options),
                 preconditioner="dense LU" if dense_lu else "near-field LU",
                 near_ratio=near_ratio, steps=steps,
                 s_per_step=total / steps, bem_s=float(np.median(bem)),
@@ -196,10 +200,11 @@ def throughput() -> dict:
                 matmul_gflops=mm)
 
 
-def _sub(args: list[str], single_thread: bool = False) -> dict | None:
+def _sub(args: list[str], threads: int | None = None) -> dict | None:
     env = dict(os.environ)
-    if single_thread:
-        env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    if threads is not None:
+        n = str(threads)
+        env.update(OMP_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n, NUMBA_NUM_THREADS=n)
     r = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True,
                        env=env)
     if r.returncode != 0:
@@ -214,7 +219,7 @@ def _ratio(near_ratio: str) -> float | None:
 
 
 def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("element",),
-         steps_out="bench_backends_steps.csv"):
+         steps_out="bench_backends_steps.csv", threads=1):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
@@ -238,14 +243,14 @@ def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("eleme
         [(lv, pre) for lv in compare_levels for pre in ("dense", "near")]
     for level, pre in runs if "steps" in tables else []:
         for ratio in near_ratios:
-            row = _sub(["--step", str(level), str(steps), pre, ratio], single_thread=True)
+            row = _sub(["--step", str(level), str(steps), pre, ratio], threads=threads)
             if row:
                 step_rows.append(row)
                 print(json.dumps(row))
                 write_csv(OUT / steps_out, step_rows)
     if "throughput" not in tables:
         return
-    tp = _sub(["--throughput"], single_thread=True)
+    tp = _sub(["--throughput"], threads=1)
     print(json.dumps(tp))
     write_csv(OUT / "bench_backends_throughput.csv", [tp])
 
@@ -273,6 +278,8 @@ if __name__ == "__main__":
                         "(BemOptions.near_ratio; 'element': the element's own default)")
         ap.add_argument("--steps-out", default="bench_backends_steps.csv",
                         help="file name of the steps table in benchmarks/output")
+        ap.add_argument("--threads", type=int, default=1,
+                        help="threads of the step cases (numba, BLAS; 1: as a sweep worker)")
         a = ap.parse_args()
         main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels,
-             a.near_ratios, a.steps_out)
+             a.near_ratios, a.steps_out, a.threads)

@@ -140,6 +140,36 @@ def test_matrix_and_apply_agree(rng):
         assert np.allclose(A @ f.ravel(), S.apply(f).ravel(), atol=1e-13)
 
 
+@pytest.mark.parametrize("wall", [False, True])
+def test_shared_far_sources_equal_the_same_rule_per_element(wall, rng):
+    """Flat P1 triangles evaluate the far field once per edge midpoint, a point the edge's
+    two triangles share (BemSurface.far_shared). The same midpoint rule evaluated per
+    element (each triangle its own three sources) is the same operator: matrix and applied
+    velocities agree to rounding, with one far evaluation per edge instead of one per
+    element point, and both modes leave out the near elements' shares alike (the targets of
+    a 642-node sphere 0.1 above the wall have elements of both kinds at every distance)."""
+    from dataclasses import replace
+
+    from vesifem.bem import BemSurface
+
+    m = unit_sphere(3, 1)
+    m = m.with_points(np.asarray(m.points) + [0.0, 1.1, 0.0])
+    surf = BemSurface.from_mesh(m)
+    pts, w, _, n_edges = surf.far_shared
+    assert n_edges == m.topology.edges.shape[0] == 3 * m.n_points - 6
+    E = m.n_triangles
+    own = replace(surf, far_shared=(pts, w, np.arange(3 * E).reshape(E, 3), 3 * E))
+    shared, per_element = surf.single_layer(m.points, wall), own.single_layer(m.points, wall)
+    A, B = shared.matrix(), per_element.matrix()
+    assert np.abs(A - B).max() < 1e-13 * np.abs(B).max()
+    assert shared.kernel_evaluations[0] == m.n_points * n_edges
+    assert per_element.kernel_evaluations[0] == m.n_points * 3 * E
+    f = rng.normal(size=(m.n_points, 3))
+    u = np.abs(A @ f.ravel()).max()
+    assert np.abs(shared.apply(f) - per_element.apply(f)).max() < 1e-13 * u
+    assert np.abs(shared.apply(f).ravel() - A @ f.ravel()).max() < 1e-13 * u
+
+
 @pytest.mark.parametrize("order", [1, 2])
 def test_near_singular_off_surface_targets(order):
     """"Near" is closer than the element's near_ratio (1.0 element diameters for flat P1

@@ -92,6 +92,28 @@ def test_matrix_free_corrected_equals_its_stored_matrix():
     assert np.abs(a - b).max() < 1e-12 * np.abs(a).max()
 
 
+def test_single_precision_dense_backend_applies_its_entries_exactly(rng):
+    """The dense backend stores the matrix in float32 (BemOptions.single_precision) and
+    applies it in double precision: each entry is the double-precision one rounded
+    (|G32 - G64| <= 2^-24 |G64| entry by entry, the float32 rounding bound), the apply is
+    the product with exactly those entries (to double rounding, so GMRES sees a linear
+    map), and the matrix takes half the memory."""
+    m, P, f = _case(2, "wall")
+    surf = BemSurface.from_mesh(m)
+    single = make_single_layer(surf, P, True, 1.0, BemOptions(backend="dense"))
+    double = make_single_layer(surf, P, True, 1.0,
+                               BemOptions(backend="dense", single_precision=False))
+    G32, G64 = single.dense(), double.dense()
+    assert G32.dtype == np.float32 and G64.dtype == np.float64
+    assert (np.abs(G32.astype(np.float64) - G64) <= 2.0**-24 * np.abs(G64)).all()
+    assert single.memory_bytes * 2 == double.memory_bytes
+    g = rng.normal(size=f.shape)
+    exact = (G32.astype(np.float64) @ (f - 3 * g).ravel()).reshape(-1, 3)
+    scale = np.abs(G32).max() * np.abs(f - 3 * g).sum()
+    assert np.abs(single.apply(f - 3 * g) - exact).max() < 1e-15 * scale
+    assert np.abs(single.apply(f) - 3 * single.apply(g) - exact).max() < 1e-15 * scale
+
+
 def test_bad_bem_settings_are_refused():
     with pytest.raises(SceneError, match="backend"):
         Scene.from_dict({"bem": {"backend": "multipole"}})
@@ -112,7 +134,7 @@ def _iterations(level, explicit=False):
     op = make_operator("fem-p1-lumped", mesh)
     model = VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
                          bem_options=BemOptions(backend="corrected"), dense_lu_max=0,
-                         tension_near_field_min=0)
+                         tension_near_field_min=0, gmres_rtol=1e-8)
     if explicit:
         return model.solve(P).gmres_iterations
     return model.solve_semi_implicit(P, 0.05).gmres_iterations
@@ -133,8 +155,9 @@ def test_near_field_preconditioner_bounds_the_iterations(level):
 
 def test_near_field_preconditioner_with_loops_own_hessian():
     """Loop (162 control points): the sparse near-field system with Loop's bending Hessian
-    (no auxiliary w) preconditions the same saddle system as the dense LU: GMRES converges
-    within MAX_ITERATIONS and both give the same velocity to the GMRES tolerance."""
+    (no auxiliary w) preconditions the same saddle system as the dense LU: GMRES (to 1e-8)
+    converges within MAX_ITERATIONS and both give the same velocity to 100 times the GMRES
+    tolerance (the preconditioned residual it stops on is about the relative error)."""
     from vesifem.dynamics.model import VesicleModel
     from vesifem.dynamics.prepare import spheroid_mesh
     from vesifem.operators import make_operator
@@ -143,11 +166,13 @@ def test_near_field_preconditioner_with_loops_own_hessian():
     op = make_operator("loop", mesh)
     X = op.fit_control_points(np.asarray(mesh.points))
     X[:, 1] += 1.1 - X[:, 1].mean()
+    rtol = 1e-8
     fields = [VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
-                           dense_lu_max=m).solve_semi_implicit(X, 0.05) for m in (0, 10**6)]
+                           dense_lu_max=m, gmres_rtol=rtol).solve_semi_implicit(X, 0.05)
+              for m in (0, 10**6)]
     assert fields[0].gmres_iterations <= MAX_ITERATIONS
     v0, v1 = fields[0].velocity, fields[1].velocity
-    assert np.abs(v0 - v1).max() < 1e-6 * np.abs(v1).max()
+    assert np.abs(v0 - v1).max() < 100 * rtol * np.abs(v1).max()
 
 
 @pytest.mark.slow

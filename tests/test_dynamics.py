@@ -9,7 +9,7 @@ from conftest import fit_order
 from vesifem.analysis.bending import ellipsoid_meshes
 from vesifem.bem.green import BLAKE, OSEEN
 from vesifem.dynamics.integrators import step
-from vesifem.dynamics.model import SolverError, VesicleModel
+from vesifem.dynamics.model import GMRES_RTOL, SolverError, VesicleModel
 from vesifem.dynamics.run import SimulationError, read_diagnostics, run, transition_time
 from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
@@ -83,16 +83,20 @@ def test_model_builds_only_what_it_needs(oblate_model):
         VesicleModel(op, shear_rate=-1.0)
 
 
+@pytest.mark.parametrize("rtol", [1e-8, GMRES_RTOL])
 @pytest.mark.parametrize("semi", [False, True])
-def test_velocity_is_surface_divergence_free(oblate_model, semi):
+def test_velocity_is_surface_divergence_free(oblate_model, semi, rtol):
+    """The constraint D v = 0 holds to the solve's tolerance: the true relative residual
+    within 10 rtol (the slack KrylovResult.converged allows), the divergence within
+    100 rtol of its scale, at the default tolerance and at 1e-8."""
     op, P = oblate_model
-    model = VesicleModel(op, wall=True, shear_rate=1.0)
+    model = VesicleModel(op, wall=True, shear_rate=1.0, gmres_rtol=rtol)
     Q = P + [0.0, 1.5, 0.0]
     vf = model.solve_semi_implicit(Q, 0.01) if semi else model.solve(Q)
     D = vf.state.divergence
     scale = np.abs(D).sum(axis=1).max() * np.abs(vf.velocity).max()
-    assert np.abs(D @ vf.velocity.ravel()).max() < 1e-6 * scale
-    assert vf.gmres_residual < 1e-7
+    assert np.abs(D @ vf.velocity.ravel()).max() < 100 * rtol * scale
+    assert vf.gmres_residual < 10 * rtol
 
 
 def test_relaxation_energy_decreases_and_invariants_hold(oblate_model):
@@ -159,7 +163,9 @@ def test_trapezoidal_iteration_failure_is_reported(oblate_model):
 
 
 def test_run_writes_outputs(tmp_path):
-    s = small_scene(output={"plots": True})
+    # (GMRES to 1e-8: the frames' fields are compared with fresh solves below, whose lagged
+    # and fresh preconditioners differ by the solve's tolerance)
+    s = small_scene(output={"plots": True}, model={"gmres_rtol": 1e-8})
     res = run(s, out=tmp_path, progress=False)
     d = read_diagnostics(tmp_path / "diagnostics.csv")
     assert len(d["t"]) == 5 and np.allclose(d["t"], [0.02, 0.04, 0.06, 0.08, 0.1])
@@ -172,7 +178,7 @@ def test_run_writes_outputs(tmp_path):
     # every frame holds the fields of its own shape (not of the step before): its tension is
     # the one a semi-implicit solve at the frame's points gives (the last frame: an explicit
     # solve), to the GMRES tolerance; its geometry is the diagnostics row's
-    model = VesicleModel(res.operator)
+    model = VesicleModel(res.operator, gmres_rtol=1e-8)
     for f in series["files"][1:]:
         mesh, pd = read_mesh(tmp_path / f["name"])
         assert {"tension", "bending_force", "tension_force", "velocity"} <= set(pd)
@@ -353,11 +359,12 @@ def test_operators_with_and_without_wall_run_and_are_divergence_free(tmp_path, o
     res = run(s, out=tmp_path, progress=False)
     assert res.summary["status"] == "completed"
     assert res.summary["t_final"] == pytest.approx(0.08)
-    model = VesicleModel(res.operator, wall=wall, shear_rate=1.0)
+    rtol = 1e-8  # the divergence to 100 rtol, as in test_velocity_is_surface_divergence_free
+    model = VesicleModel(res.operator, wall=wall, shear_rate=1.0, gmres_rtol=rtol)
     vf = model.solve(res.state.points)
     D = vf.state.divergence
     scale = np.abs(D).sum(axis=1).max() * np.abs(vf.velocity).max()
-    assert np.abs(D @ vf.velocity.ravel()).max() < 1e-6 * scale
+    assert np.abs(D @ vf.velocity.ravel()).max() < 100 * rtol * scale
 
 
 def test_transition_time_interpolation():

@@ -309,7 +309,8 @@ def test_a_stale_factorisation_is_abandoned_after_its_price_in_iterations(monkey
 
     def model(points, triangles):
         op = make_operator("fem-p1-lumped", SurfaceMesh(points, triangles))
-        return VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True)
+        return VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
+                            gmres_rtol=1e-8)  # (the velocities compared to 100 rtol below)
 
     old = model(X, tri)
     old.solve_semi_implicit(X, 0.05)

@@ -12,7 +12,8 @@ u(x_i) = (1/8πη) ∫_S G(x_i, y) f(y) dS(y) of :mod:`vesifem.bem.single_layer`
 Backends:
 
 * :class:`DenseBackend` - today's full quadrature, every (target, element) pair by the rules of
-  :mod:`vesifem.bem.quadrature`, stored as a dense matrix (72 N² bytes).
+  :mod:`vesifem.bem.quadrature`, stored as a dense matrix (36 N² bytes in single precision,
+  the default ``BemOptions.single_precision``, applied in double; 72 N² in double).
 * :class:`CorrectedBackend` - a point sum over the density points (N² kernel evaluations,
   against 3·N·T ≈ 6 N² for the full quadrature) plus a sparse *near-field correction*: for the
   elements within ``correction_ratio`` diameters of a target, the exact element integral
@@ -51,6 +52,7 @@ from scipy.spatial import cKDTree
 from vesifem.bem.point_sum import (
     kernel_apply,
     kernel_matrix,
+    mixed_matvec,
     pair_add_dense,
     pair_apply,
     pair_point_blocks,
@@ -187,23 +189,31 @@ class SingleLayerOperator(ABC):
 
 
 class DenseBackend(SingleLayerOperator):
-    """The full quadrature as a dense matrix.
+    """The full quadrature as a dense matrix, in single precision where
+    ``BemOptions.single_precision`` (applied with double-precision products and sums).
 
     Args:
         layer: the single layer.
-        buffer: optional (3M, 3N) float64 array to assemble into (reused across steps).
+        buffer: optional (3M, 3N) array of the stored precision to assemble into (reused
+            across steps).
     """
 
     def __init__(self, layer: SingleLayer, buffer: np.ndarray | None = None):
         super().__init__(layer)
         t0 = time.perf_counter()
-        if buffer is None or buffer.shape != layer.shape:
-            buffer = np.zeros(layer.shape)
+        dtype = np.float32 if layer.options.single_precision else np.float64
+        if buffer is None or buffer.shape != layer.shape or buffer.dtype != dtype:
+            buffer = np.empty(layer.shape, dtype=dtype)
         self.G = layer.matrix(out=buffer)
         self.timings["assembly"] = time.perf_counter() - t0
 
     def apply(self, f: np.ndarray) -> np.ndarray:
-        return (self.G @ np.asarray(f).ravel()).reshape(-1, 3)
+        x = np.ascontiguousarray(f, dtype=np.float64).ravel()
+        if self.G.dtype == np.float64:
+            return (self.G @ x).reshape(-1, 3)
+        out = np.empty(self.G.shape[0])
+        mixed_matvec(self.G, x, out)
+        return out.reshape(-1, 3)
 
     def dense(self) -> np.ndarray:
         return self.G
@@ -266,7 +276,7 @@ class CorrectedBackend(_PointSumBackend):
         self.K: np.ndarray | None = None
         if store_kernel:
             t0 = time.perf_counter()
-            if buffer is None or buffer.shape != layer.shape:
+            if buffer is None or buffer.shape != layer.shape or buffer.dtype != np.float64:
                 buffer = np.empty(layer.shape)
             kernel_matrix(layer.green, layer.targets, self.sources, self.weights, True,
                           layer.scale, buffer)

@@ -13,10 +13,16 @@ diameter:
   until every leaf is farther than near_ratio times its own size from the singularity (or the
   depth reaches max_depth); the leaf rule on each leaf;
 * intermediate (near_ratio <= r < far_ratio): the precomputed ``mid`` rule;
-* far (r >= far_ratio): the precomputed ``far`` rule. 85 % of the kernel evaluations (2562
-  nodes) are these, so the loop evaluates them per chunk of ``FAR_CHUNK`` elements with the
-  structure-of-arrays :func:`vesifem.bem.green.green_block` (SIMD) and then adds each far
-  element's block; the other rules go element by element.
+* far (r >= far_ratio): the precomputed ``far`` rule, evaluated as point sources shared
+  between elements (:func:`far_sources`): where an element type has a degree-2 rule whose
+  points neighbours share (flat P1 triangles: the edge midpoints, one source per edge, 3N in
+  all), the kernel is evaluated once per shared point, otherwise once per element point
+  (6N for basix's interior 3-point rule). The far field is 80-90 % of the kernel
+  evaluations, so the loop evaluates it with the structure-of-arrays
+  :func:`vesifem.bem.green.green_block` (SIMD) at all sources, leaves out the sources'
+  shares of the target's near elements, and gathers each dof's columns from its sources
+  (one write per column). The other rules go element by element, over the elements within
+  ``far_ratio`` diameters (listed per target first).
 
 The same loop assembles the dense matrix (``density`` None) or applies the operator to a density
 without storing it.
@@ -38,9 +44,9 @@ import numpy as np
 from vesifem.bem.elements import element_eval
 from vesifem.bem.green import green_block, green_eval, oseen_distance
 
-#: elements per block of far-field kernel evaluations (9 x 3 x 128 doubles of scratch
-#: per thread: 28 kB, in the L1/L2 caches)
-FAR_CHUNK = 128
+#: sources per block of far-field kernel evaluations (the applied operator keeps one block,
+#: 9 x 384 doubles of scratch per thread: 28 kB, in the L1/L2 caches; the matrix keeps all)
+FAR_CHUNK = 384
 
 
 @nb.njit(cache=True, inline="always")
@@ -183,81 +189,170 @@ def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, loc, G, y, b
                 _add(G, gl_w[ia] * gl_w[ib] * sa * det * J, b, n, loc)
 
 
+def far_sources(far_rule, dofs: np.ndarray, ndofs: np.ndarray, elem_src: np.ndarray,
+                n_src: int) -> tuple:
+    """The far rule as point sources shared between elements, and its maps to the dofs.
+
+    Point q of element e is source ``elem_src[e, q]``; elements that share a point (the
+    edge midpoints of neighbouring flat triangles) share its source, so that the loop
+    evaluates the kernel there once. Source s adds Σ w G(x, p_s) to the dofs of its entries:
+    ``merged`` sums the entries of all its elements per dof (used where all of them are far
+    from the target), ``by_element`` keeps them per element (used where some are not).
+
+    Args:
+        far_rule: (pos (E, nq, 3), wJ (E, nq), N (E, nq, nmax)) from :func:`tabulate`.
+        dofs, ndofs: (E, nmax), (E,) the element dofs.
+        elem_src: (E, nq) source of each rule point.
+        n_src: number of sources S.
+
+    Returns:
+        (P, m_ptr, m_dof, m_w, x_ptr, x_elem, x_dof, x_w, d_ptr, d_src, d_w): P (4, S) the
+        source positions (rows x, y, z) and a unit weight row (the layout of
+        ``green_block``); the merged map (CSR by source: dof, weight), the per-element map
+        (CSR by source: element, dof, weight) and the merged map by dof (CSR by dof: source,
+        weight). Weights are N_a(p_q) w_q J_q; zero ones are dropped.
+    """
+    pos, wj, N = far_rule
+    E, nq = wj.shape
+    nmax = dofs.shape[1]
+    P = np.ones((4, n_src))
+    P[:3, elem_src.ravel()] = pos.reshape(-1, 3).T
+    w = (wj[:, :, None] * N).ravel()  # (E, nq, nmax)
+    src = np.broadcast_to(elem_src[:, :, None], (E, nq, nmax)).ravel()
+    elem = np.broadcast_to(np.arange(E)[:, None, None], (E, nq, nmax)).ravel()
+    dof = np.broadcast_to(dofs[:, None, :], (E, nq, nmax)).ravel()
+    valid = np.broadcast_to((np.arange(nmax)[None, :] < ndofs[:, None])[:, None, :],
+                            (E, nq, nmax)).ravel() & (w != 0.0)
+    src, elem, dof, w = src[valid], elem[valid], dof[valid], w[valid]
+    order = np.argsort(src, kind="stable")
+
+    def ptr(keys: np.ndarray) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(np.bincount(keys, minlength=n_src))])
+
+    x = (ptr(src), elem[order], dof[order], w[order])
+    n_dof = int(dofs.max()) + 1
+    key, inv = np.unique(src * n_dof + dof, return_inverse=True)
+    mw = np.bincount(inv, weights=w, minlength=key.size)
+    ms, md = key // n_dof, key % n_dof
+    m = (ptr(ms), md, mw)
+    by_dof = np.argsort(md, kind="stable")
+    d = (np.concatenate([[0], np.cumsum(np.bincount(md, minlength=n_dof))]), ms[by_dof],
+         mw[by_dof])
+    return tuple(np.ascontiguousarray(a) for a in (P, *m, *x, *d))
+
+
 @nb.njit(cache=True)
-def _far_sources(far_rule, data, matrix_mode, density):
-    """The far rule's points as rows P (4, E nq): x, y, z and w J of point k = e nq + q; and,
-    to apply the operator, the density at each point fpt (E nq, 3) (empty in matrix mode)."""
-    far_pos, far_wj, far_N = far_rule
-    dofs, ndofs = data[1], data[2]
-    E, nq = far_wj.shape
-    P = np.empty((4, E * nq))
-    fpt = np.zeros((E * nq if not matrix_mode else 0, 3))
-    for e in range(E):
-        for q in range(nq):
-            k = e * nq + q
-            for m in range(3):
-                P[m, k] = far_pos[e, q, m]
-            P[3, k] = far_wj[e, q]
-            if not matrix_mode:
-                for a in range(ndofs[e]):
-                    for m in range(3):
-                        fpt[k, m] += far_N[e, q, a] * density[dofs[e, a], m]
-    return P, fpt
+def _source_densities(far, density):
+    """The density at the far sources, per merged entry fm (S, 3) and per element entry
+    fx (nnz, 3): Σ w f_dof (matrix-free mode)."""
+    P, m_ptr, m_dof, m_w, x_ptr, _, x_dof, x_w = far[:8]
+    S = P.shape[1]
+    fm = np.zeros((S, 3))
+    fx = np.empty((x_w.size, 3))
+    for s in range(S):
+        for k in range(m_ptr[s], m_ptr[s + 1]):
+            for c in range(3):
+                fm[s, c] += m_w[k] * density[m_dof[k], c]
+        for k in range(x_ptr[s], x_ptr[s + 1]):
+            for c in range(3):
+                fx[k, c] = x_w[k] * density[x_dof[k], c]
+    return fm, fx
+
+
+@nb.njit(cache=True, inline="always")
+def _source_rows(g, j, w, dof, rows):
+    """rows (3, 3N) += w G(x, p_s) in the columns of ``dof`` (kernel values g[:, j])."""
+    col = 3 * dof
+    for k in range(3):
+        for m in range(3):
+            rows[k, col + m] += w * g[3 * k + m, j]
+
+
+@nb.njit(cache=True, inline="always")
+def _source_velocity(g, j, f, k, scale, u):
+    """u (3,) += scale G(x, p_s) f[k] (kernel values g[:, j])."""
+    f0, f1, f2 = f[k, 0], f[k, 1], f[k, 2]
+    u[0] += scale * (g[0, j] * f0 + g[1, j] * f1 + g[2, j] * f2)
+    u[1] += scale * (g[3, j] * f0 + g[4, j] * f1 + g[5, j] * f2)
+    u[2] += scale * (g[6, j] * f0 + g[7, j] * f1 + g[8, j] * f2)
 
 
 @nb.njit(cache=True, boundscheck=False)
-def _far_rows(e, k0, nq, n, dofs, far_N, g, scale, rows):
-    """Add far element e's block, scale Σ_q N_a(p_q) w_q G(x, p_q), from the weighted kernel
-    values g[:, k0 + q] of its nq points to the target's rows (3, 3N)."""
-    r0, r1, r2 = rows[0], rows[1], rows[2]
-    for a in range(n):
+def _far_rows(green, x, far, near, near_src, scale, g, rows):
+    """The far rule of every element not ``near`` the target x, added to the target's rows
+    (3, 3N): the block kernel at all S sources (g (9, S)); a source of a near element
+    (``near_src``) adds the entries of its other, far elements and is then zeroed; each
+    dof's columns then get the sum over its merged entries (a gather: one write per column
+    instead of one per element and point). Returns the number of kernel evaluations."""
+    P, x_ptr, x_elem, x_dof, x_w, d_ptr, d_src, d_w = (far[0], far[4], far[5], far[6], far[7],
+                                                        far[8], far[9], far[10])
+    S = P.shape[1]
+    for s0 in range(0, S, FAR_CHUNK):
+        green_block(green, x, P, s0, min(S, s0 + FAR_CHUNK), g, s0)
+    for s in range(S):
+        if near_src[s]:
+            for k in range(x_ptr[s], x_ptr[s + 1]):
+                if not near[x_elem[k]]:
+                    _source_rows(g, s, scale * x_w[k], x_dof[k], rows)
+            for c in range(9):
+                g[c, s] = 0.0
+    for a in range(d_ptr.size - 1):
         s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
-        for q in range(nq):
-            c = far_N[e, q, a]
-            k = k0 + q
-            s0 += c * g[0, k]
-            s1 += c * g[1, k]
-            s2 += c * g[2, k]
-            s3 += c * g[3, k]
-            s4 += c * g[4, k]
-            s5 += c * g[5, k]
-            s6 += c * g[6, k]
-            s7 += c * g[7, k]
-            s8 += c * g[8, k]
-        col = 3 * dofs[e, a]
-        r0[col] += scale * s0
-        r0[col + 1] += scale * s1
-        r0[col + 2] += scale * s2
-        r1[col] += scale * s3
-        r1[col + 1] += scale * s4
-        r1[col + 2] += scale * s5
-        r2[col] += scale * s6
-        r2[col + 1] += scale * s7
-        r2[col + 2] += scale * s8
+        for k in range(d_ptr[a], d_ptr[a + 1]):
+            j = d_src[k]
+            w = d_w[k]
+            s0 += w * g[0, j]
+            s1 += w * g[1, j]
+            s2 += w * g[2, j]
+            s3 += w * g[3, j]
+            s4 += w * g[4, j]
+            s5 += w * g[5, j]
+            s6 += w * g[6, j]
+            s7 += w * g[7, j]
+            s8 += w * g[8, j]
+        col = 3 * a
+        rows[0, col] += scale * s0
+        rows[0, col + 1] += scale * s1
+        rows[0, col + 2] += scale * s2
+        rows[1, col] += scale * s3
+        rows[1, col + 1] += scale * s4
+        rows[1, col + 2] += scale * s5
+        rows[2, col] += scale * s6
+        rows[2, col + 1] += scale * s7
+        rows[2, col + 2] += scale * s8
+    return S
 
 
 @nb.njit(cache=True, boundscheck=False)
-def _far_velocity(k0, kp, nq, g, fpt, scale, u):
-    """u (3,) += scale Σ_q w_q G(x, p_q) f(p_q) over a far element's nq points (kernel
-    values g[:, k0 + q], densities fpt[kp + q])."""
-    u0 = u1 = u2 = 0.0
-    for q in range(nq):
-        k, j = k0 + q, kp + q
-        f0, f1, f2 = fpt[j, 0], fpt[j, 1], fpt[j, 2]
-        u0 += g[0, k] * f0 + g[1, k] * f1 + g[2, k] * f2
-        u1 += g[3, k] * f0 + g[4, k] * f1 + g[5, k] * f2
-        u2 += g[6, k] * f0 + g[7, k] * f1 + g[8, k] * f2
-    u[0] += scale * u0
-    u[1] += scale * u1
-    u[2] += scale * u2
+def _far_velocity(green, x, far, near, near_src, fm, fx, scale, g, u):
+    """u (3,) += the far rule of every element not ``near`` the target x, from the shared
+    sources: per chunk the block kernel, then each source's merged density, or, for a source
+    of a near element (``near_src``), the entries of its other, far elements. Returns the
+    number of kernel evaluations."""
+    P, x_ptr, x_elem = far[0], far[4], far[5]
+    S = P.shape[1]
+    chunk = g.shape[1]
+    for s0 in range(0, S, chunk):
+        s1 = min(S, s0 + chunk)
+        green_block(green, x, P, s0, s1, g, 0)
+        for s in range(s0, s1):
+            j = s - s0
+            if near_src[s]:
+                for k in range(x_ptr[s], x_ptr[s + 1]):
+                    if not near[x_elem[k]]:
+                        _source_velocity(g, j, fx, k, scale, u)
+            else:
+                _source_velocity(g, j, fm, s, scale, u)
+    return S
 
 
 @nb.njit(cache=True, parallel=True)
 def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing_uv,
-                        centre, diam, far_rule, mid_rule, leaf_pts, leaf_w, gl_x, gl_w,
-                        far_ratio, near_ratio, max_depth, matrix_mode, density, scale, out,
-                        counts):
-    """Accumulate ``scale`` times the single layer ∫G N dS over all elements into ``out``.
+                        centre, diam, far_rule, far, elem_src, mid_rule, leaf_pts, leaf_w,
+                        gl_x, gl_w, far_ratio, near_ratio, max_depth, matrix_mode, density,
+                        scale, out, counts):
+    """``scale`` times the single layer ∫G N dS over all elements: the matrix, written into
+    ``out``, or the velocities, added to ``out``.
 
     Args:
         green: kernel id (:mod:`vesifem.bem.green`).
@@ -267,6 +362,8 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
             target's reference coordinates there.
         centre, diam: (E, 3) element centres and (E,) diameters.
         far_rule, mid_rule: tabulated rules (pos, wJ, N) from :func:`tabulate`.
+        far, elem_src: the far rule's shared sources (:func:`far_sources`) and the (E, nq)
+            source of each of its points.
         leaf_pts, leaf_w: reference rule of the adaptive leaves.
         gl_x, gl_w: Gauss-Legendre rule on [0, 1] of the Duffy transformation.
         matrix_mode: True -> out (3M, 3N_dofs) dense matrix; False -> out (M, 3) velocities of
@@ -278,9 +375,10 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
     ndofs = data[2]
     E, nmax = dofs.shape
     M = targets.shape[0]
-    far_N = far_rule[2]
-    nq = far_N.shape[1]
-    P, fpt = _far_sources(far_rule, data, matrix_mode, density)
+    nq = elem_src.shape[1]
+    S = far[0].shape[1]
+    fm, fx = _source_densities(far, density) if not matrix_mode else \
+        (np.zeros((0, 3)), np.zeros((0, 3)))
     far2 = far_ratio * far_ratio
     ncol = out.shape[1] if matrix_mode else 0
     for i in nb.prange(M):
@@ -289,37 +387,42 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         y = np.empty(3)
         b = np.zeros(nmax)
         loc = np.zeros((nmax, 3, 3))
-        g = np.empty((9, FAR_CHUNK * nq))
+        # kernel values: at every source (matrix mode), or per chunk of sources
+        g = np.empty((9, S if matrix_mode else FAR_CHUNK))
         # the target's three matrix rows, accumulated in a buffer that stays in cache, then
         # copied (the rows of ``out`` are written once)
         rows = np.zeros((3, ncol))
         u = np.zeros(3)
-        skip = np.zeros(E, dtype=np.bool_)
+        # the elements not integrated by the far rule: singular (x on e) and near (within
+        # far_ratio diameters), and the sources of their far-rule points
+        near = np.zeros(E, dtype=np.bool_)
+        near_src = np.zeros(S, dtype=np.bool_)
+        regular = np.empty(E, dtype=np.int64)
+        n_regular = 0
         for s in range(sing_ptr[i], sing_ptr[i + 1]):
-            skip[sing_elem[s]] = True
+            near[sing_elem[s]] = True
+        for e in range(E):
+            d0, d1, d2 = x[0] - centre[e, 0], x[1] - centre[e, 1], x[2] - centre[e, 2]
+            if not near[e] and d0 * d0 + d1 * d1 + d2 * d2 < far2 * diam[e] * diam[e]:
+                near[e] = True
+                regular[n_regular] = e
+                n_regular += 1
+            if near[e]:
+                for q in range(nq):
+                    near_src[elem_src[e, q]] = True
         # stack for the adaptive subdivision: corners (3, 2) and depth per entry
         stack = np.empty((4 * max_depth + 8, 3, 2))
         depth = np.empty(4 * max_depth + 8, dtype=np.int64)
-        n_far = 0
-        for e0 in range(0, E, FAR_CHUNK):
-            e1 = min(E, e0 + FAR_CHUNK)
-            green_block(green, x, P, e0 * nq, e1 * nq, g, 0)
-            for e in range(e0, e1):
-                if skip[e]:
-                    continue
-                d0, d1, d2 = x[0] - centre[e, 0], x[1] - centre[e, 1], x[2] - centre[e, 2]
-                if d0 * d0 + d1 * d1 + d2 * d2 < far2 * diam[e] * diam[e]:
-                    _regular_block(green, element, data, x, e, centre, diam, far_rule,
-                                   mid_rule, leaf_pts, leaf_w, far_ratio, near_ratio,
-                                   max_depth, loc, G, y, b, stack, depth, counts[i])
-                    _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
-                    continue
-                n_far += 1
-                if matrix_mode:
-                    _far_rows(e, (e - e0) * nq, nq, ndofs[e], dofs, far_N, g, scale, rows)
-                else:
-                    _far_velocity((e - e0) * nq, e * nq, nq, g, fpt, scale, u)
-        counts[i, 0] += n_far * nq
+        if matrix_mode:
+            counts[i, 0] += _far_rows(green, x, far, near, near_src, scale, g, rows)
+        else:
+            counts[i, 0] += _far_velocity(green, x, far, near, near_src, fm, fx, scale, g, u)
+        for r in range(n_regular):
+            e = regular[r]
+            _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
+                           leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b,
+                           stack, depth, counts[i])
+            _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
         for s in range(sing_ptr[i], sing_ptr[i + 1]):
             e = sing_elem[s]
             _singular_block(green, element, data, x, e, sing_uv[s, 0], sing_uv[s, 1], gl_x,
@@ -327,7 +430,7 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
             _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
         if matrix_mode:
             for k in range(3):
-                out[3 * i + k, :] += rows[k]
+                out[3 * i + k, :] = rows[k]
         else:
             for k in range(3):
                 out[i, k] += u[k]

@@ -22,7 +22,12 @@ import numpy as np
 
 from vesifem.bem import green as greens
 from vesifem.bem.elements import LAGRANGE, LOOP, lagrange_data, loop_data
-from vesifem.bem.quadrature import pair_blocks_kernel, single_layer_kernel, tabulate
+from vesifem.bem.quadrature import (
+    far_sources,
+    pair_blocks_kernel,
+    single_layer_kernel,
+    tabulate,
+)
 from vesifem.conventions import WALL_AXIS
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.geometry.reference import node_coordinates, triangle_quadrature
@@ -41,7 +46,9 @@ class BemOptions:
     ``near_ratio``: "near" means closer than ``near_ratio`` element diameters to the element's
     centre; those pairs are integrated adaptively. None (the default) takes the element's own
     (:attr:`BemSurface.near_ratio`: 1.0 for flat P1 triangles, 1.5 for curved P2 and Loop
-    elements). Pairs beyond ``far_ratio`` diameters use the 3-point rule, the rest the 7-point
+    elements). Pairs beyond ``far_ratio`` diameters use a 3-point rule of degree
+    ``far_degree`` (2: on flat P1 triangles the edge midpoints, shared by neighbours,
+    :attr:`BemSurface.far_shared`; elsewhere basix's interior points), the rest the 7-point
     rule. tests/test_bem.py checks the resulting accuracy against refined reference integrals
     for targets at 1e-3 to 10 element sizes.
     """
@@ -62,6 +69,12 @@ class BemOptions:
     preconditioner_ratio: float = 1.0
     #: requested relative precision of the FMM
     fmm_eps: float = 1e-7
+    #: the dense backend stores its matrix in single precision and applies it with double
+    #: precision products and sums (:func:`vesifem.bem.point_sum.mixed_matvec`): half the
+    #: memory and half the time per apply, which reads the whole matrix. The rounding, 6e-8
+    #: relative per entry, is 1e-2-3e-4 of the quadrature error (4e-6-2e-4 against a refined
+    #: reference: ``benchmarks/output/bench_quadrature.csv``)
+    single_precision: bool = True
     #: largest dense point-sum kernel matrix the corrected backend stores (bytes)
     kernel_bytes_max: int = 3 * 2**30
     #: auto: dense quadrature up to this many dofs, FMM from ``auto_fmm_min`` on
@@ -95,6 +108,10 @@ class BemSurface:
     _targets_fn: Callable[[np.ndarray], np.ndarray] = field(repr=False)
     element: int = LAGRANGE
     near_ratio: float = 1.5
+    #: the far rule of degree 2 as points shared between elements, where the element type
+    #: has one: (reference points (nq, 2), weights (nq,), (E, nq) shared point index of each
+    #: element's points, number of shared points); None: the elements' own basix rule
+    far_shared: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None
 
     @staticmethod
     def _csr(targets: np.ndarray, elems: np.ndarray, uv: np.ndarray, n: int):
@@ -112,9 +129,19 @@ class BemSurface:
         E, n = tri.shape
         ptr, el, uv = cls._csr(tri.ravel(), np.repeat(np.arange(E), n), np.tile(ref, (E, 1)),
                                mesh.n_points)
+        far_shared = None
+        if order == 1:
+            # the edge-midpoint rule (degree 2, as basix's interior 3-point rule): the
+            # midpoint of edge (c_k, c_k+1) is shared by the edge's two triangles, so the far
+            # field costs one kernel evaluation per edge (3N) instead of three per triangle
+            # (6N), and its accumulation into the matrix one third of the work
+            topo = mesh.topology
+            far_shared = (np.array([[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]), np.full(3, 1.0 / 6.0),
+                          np.ascontiguousarray(topo.tri_edges, dtype=np.int64),
+                          int(topo.edges.shape[0]))
         return cls("lagrange", mesh.n_points, ptr, el, uv, tri[:, :3],
                    lambda X: lagrange_data(X, tri), lambda X: np.asarray(X, dtype=np.float64),
-                   LAGRANGE, 1.0 if order == 1 else 1.5)
+                   LAGRANGE, 1.0 if order == 1 else 1.5, far_shared)
 
     @classmethod
     def from_loop(cls, elements, limit_matrix) -> BemSurface:
@@ -171,9 +198,16 @@ class SingleLayer:
                     f"a surface point lies on or below the wall y = 0 (lowest y = {low:.4g})")
         o = options
         t0 = time.perf_counter()
-        fp, fw = triangle_quadrature(o.far_degree)
+        if surface.far_shared is not None and o.far_degree == 2:
+            fp, fw, self.elem_src, n_src = surface.far_shared
+        else:
+            fp, fw = triangle_quadrature(o.far_degree)
+            n_src = self.data[1].shape[0] * fp.shape[0]
+            self.elem_src = np.arange(n_src, dtype=np.int64).reshape(-1, fp.shape[0])
         mp, mw = triangle_quadrature(o.mid_degree)
         self.far_rule = tabulate(surface.element, self.data, fp, fw)
+        self.far_sources = far_sources(self.far_rule, self.data[1], self.data[2],
+                                       self.elem_src, n_src)
         self.mid_rule = tabulate(surface.element, self.data, mp, mw)
         self.leaf_pts, self.leaf_w = (np.ascontiguousarray(a) for a in
                                       triangle_quadrature(o.leaf_degree))
@@ -234,7 +268,8 @@ class SingleLayer:
         counts = np.zeros((targets.shape[0], 4), dtype=np.int64)
         single_layer_kernel(self.green, s.element, self.data, targets,
                             ptr, se, suv, self.centre, self.diam,
-                            self.far_rule, self.mid_rule, self.leaf_pts, self.leaf_w,
+                            self.far_rule, self.far_sources, self.elem_src, self.mid_rule,
+                            self.leaf_pts, self.leaf_w,
                             self.gl_x, self.gl_w, o.far_ratio, self.near_ratio, o.max_depth,
                             matrix_mode, density, 1.0 / (8.0 * np.pi * self.viscosity), out,
                             counts)
@@ -244,18 +279,18 @@ class SingleLayer:
         """Dense (3M, 3N) matrix, node-major.
 
         Args:
-            out: optional float64 array of that shape to fill (overwritten). Reusing one buffer
+            out: optional float64 or float32 array of that shape to fill (overwritten; each
+                target's rows are summed in double precision, then stored). Reusing one buffer
                 across time steps avoids the page faults of a fresh 0.5 GB allocation, which
                 cost as much as the quadrature itself (measured at 2562 nodes).
         """
         if out is None:
-            out = np.zeros(self.shape)
-        else:
-            if out.shape != self.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
-                raise ValueError("out must be a C-contiguous float64 array of shape "
-                                 f"{self.shape}")
-            out.fill(0.0)
-        self._run(True, np.zeros((1, 3)), out)
+            out = np.empty(self.shape)
+        elif out.shape != self.shape or out.dtype not in (np.float64, np.float32) \
+                or not out.flags.c_contiguous:
+            raise ValueError("out must be a C-contiguous float64 or float32 array of shape "
+                             f"{self.shape}")
+        self._run(True, np.zeros((1, 3)), out)  # (writes every row)
         return out
 
     def evaluate(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:

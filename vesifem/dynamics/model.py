@@ -12,11 +12,11 @@ For node (or Loop control) points X:
       (D L⁻¹ G M⁻¹ Dᵀ) γ = D L⁻¹ (v∞ + G f^κ) - α (A0/A - 1) a,
 
   solved by restarted GMRES (scipy) warm-started from the previous γ, to relative residual
-  ``gmres_rtol`` (default 1e-8, reported per step). The optional last term (``area_relaxation``
-  α, default 0; a = M_q 1 the nodal areas, A their sum, A0 the reference area) prescribes the
-  divergence D v = α (A0/A - 1) a: every nodal area grows at the same relative rate, so the
-  *total* area relaxes as dA/dt = α (A0 - A) (a global correction: the nodal areas are not
-  driven back to their own initial values).
+  ``gmres_rtol`` (default :data:`GMRES_RTOL`, reported per step). The optional last term
+  (``area_relaxation`` α, default 0; a = M_q 1 the nodal areas, A their sum, A0 the reference
+  area) prescribes the divergence D v = α (A0/A - 1) a: every nodal area grows at the same
+  relative rate, so the *total* area relaxes as dA/dt = α (A0 - A) (a global correction: the
+  nodal areas are not driven back to their own initial values).
 
 A scene builds only what it needs: no wall -> the Oseen kernel only; Ca = 0 -> no background
 flow is evaluated.
@@ -56,6 +56,21 @@ logger = logging.getLogger(__name__)
 #: near-field LU 1.2-1.3x (6.6-7.1 s against 8.7 s) with 1.14 GB peak RSS against 2.94 GB;
 #: the boundary lies between, at their geometric mean
 DENSE_LU_MAX = 1300
+
+#: default tolerance of the Krylov solves. scipy's GMRES (1.10) stops on the preconditioned
+#: residual |P r| <= rtol |P b|; with P a factorisation of (nearly) the same system that is
+#: about the relative error of the solution, the velocity and tension, where the true
+#: residual |r| / |b| is 1e3-1e5 times smaller (measured at 642 nodes, the paper's set-up:
+#: 1e-11-1e-13 at rtol 1e-8, 4e-7-8e-7 at 1e-6). A relative velocity error ε moves the nodes
+#: by ε times the step's own displacement, at most ≈ 0.5 R0 (γ̇Δt ≤ 0.25 across a vesicle
+#: of extent 2 R0): at 1e-6 that is 5e-7 R0, below 1 % of the tightest step tolerance used
+#: (6.25e-5) and 0.1 % of the default ones. 1e-8 solved 100x tighter than that for ≈ 1.5x
+#: the iterations (demo scene, 642 nodes, adaptive SBDF2 to γ̇t 5.5: 305 against 203 GMRES
+#: iterations at the output steps, t_tr 4.7106559 against 4.7106568). The tension is less
+#: accurate than the velocity: on the paper's set-up at 642 nodes the solutions at 1e-6 and
+#: 1e-8 differ by 1.4e-7-5.4e-7 of max |v| in the velocity and 2.5e-5-2.8e-5 of max |γ| in
+#: the tension (a scene that reports tensions more finely sets ``[model] gmres_rtol``)
+GMRES_RTOL = 1e-6
 
 #: the explicit schemes' tension solve: unpreconditioned up to this many nodes, preconditioned
 #: by the near-field LU (built at every solve) beyond
@@ -103,7 +118,9 @@ class VesicleModel:
         shear_rate: γ̇ in 1/simulation time (:func:`vesifem.conventions.shear_rate` from Ca;
             0: no background flow).
         viscosity: η.
-        gmres_rtol: relative residual of the tension solve.
+        gmres_rtol: the Krylov solves' tolerance (:data:`GMRES_RTOL`): scipy's GMRES stops
+            on the preconditioned residual, relative to the preconditioned right-hand
+            side.
         area_relaxation: α (1/simulation time) of the total-area drift correction (0: off);
             also the relaxation rate of the volume toward its reference when
             ``volume_constraint`` is on.
@@ -121,7 +138,8 @@ class VesicleModel:
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
-                 viscosity: float = 1.0, gmres_rtol: float = 1e-8, area_relaxation: float = 0.0,
+                 viscosity: float = 1.0, gmres_rtol: float = GMRES_RTOL,
+                 area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
                  volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX,
                  tension_near_field_min: int = TENSION_NEAR_FIELD_MIN):

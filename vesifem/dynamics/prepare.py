@@ -44,7 +44,8 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
                     dense_matrix: bool = True, dense_lu: bool = True) -> int:
     """Peak bytes of a run's linear algebra.
 
-    A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes); the FMM and
+    A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes in double
+    precision, counted so also for the dense backend's single-precision one); the FMM and
     matrix-free backends keep only the sparse near-field correction (about 160 pairs of
     (3 × 3 × 3) blocks per node: 35 kB per node). With the dense LU preconditioner
     (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, Gᵀ and

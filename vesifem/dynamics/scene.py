@@ -65,6 +65,8 @@ Example (demos/scenes/wall_shear.toml)::
     correction_ratio = 4.0   # point-sum backends: exact integrals within this many
                              # element diameters of each node
     fmm_eps = 1e-7           # requested precision of the FMM
+    single_precision = true  # the dense backend stores its matrix in float32, applies it
+                             # in double (half the memory and time per apply)
 
 Units are those of :mod:`vesifem.conventions` (R0 = 1; η = ``viscosity`` and κ = ``kappa``,
 default 1): ``ca`` is the capillary number Ca = ηγ̇R0³/κ, from which the shear rate
@@ -86,6 +88,7 @@ import tomllib
 
 from vesifem import conventions
 from vesifem.dynamics.integrators import INTEGRATORS
+from vesifem.dynamics.model import GMRES_RTOL
 from vesifem.operators import available_operators, operator_traits
 
 logger = logging.getLogger(__name__)
@@ -137,7 +140,7 @@ class ModelSpec:
     ca: float = 0.0
     kappa: float = 1.0
     viscosity: float = 1.0
-    gmres_rtol: float = 1e-8
+    gmres_rtol: float = GMRES_RTOL
     area_relaxation: float = 0.0
     area_correction: bool = False
     volume_correction: bool = False
@@ -185,6 +188,7 @@ class BemSpec:
     backend: str = "auto"
     correction_ratio: float = 4.0
     fmm_eps: float = 1e-7
+    single_precision: bool = True
 
 
 @dataclass
@@ -364,7 +368,7 @@ class Scene:
 
         b = self.bem
         return BemOptions(backend=b.backend, correction_ratio=b.correction_ratio,
-                          fmm_eps=b.fmm_eps)
+                          fmm_eps=b.fmm_eps, single_precision=b.single_precision)
 
     def with_end(self, end: float) -> Scene:
         """The same scene with another end time (reported units)."""

@@ -120,7 +120,7 @@ class SaddleSystem:
         factors = [self.H] if self.H is not None else [self.K, self.K]
         # column-major, as LAPACK factorises it in place: the transposed blocks are row-major
         A: np.ndarray = np.zeros((self.size, self.size), dtype=dtype, order="F")
-        Gt = np.ascontiguousarray(G.T)
+        Gt = np.ascontiguousarray(G.T, dtype=np.float64)  # (G may be stored in float32)
         DT = self.D.T.tocsr()
         MinvDT = np.empty((n3, nt))
         for k in range(3):
