@@ -9,6 +9,8 @@ w_j = ∫_S N_j dS of its density basis function, so that
 The self term (source at the target) is left out: the near-field correction of
 :mod:`vesifem.bem.backends` replaces it, with the rest of the near field, by the exact element
 integrals. Kernels take plain arrays; ``green`` is a kernel id of :mod:`vesifem.bem.green`.
+Also the product of a stored single-precision matrix with a double-precision vector
+(:func:`mixed_matvec`), which the dense backend applies.
 """
 
 from __future__ import annotations

@@ -226,18 +226,17 @@ def far_sources(far_rule, dofs: np.ndarray, ndofs: np.ndarray, elem_src: np.ndar
     src, elem, dof, w = src[valid], elem[valid], dof[valid], w[valid]
     order = np.argsort(src, kind="stable")
 
-    def ptr(keys: np.ndarray) -> np.ndarray:
-        return np.concatenate([[0], np.cumsum(np.bincount(keys, minlength=n_src))])
+    def ptr(keys: np.ndarray, n: int) -> np.ndarray:  # CSR offsets of sorted keys < n
+        return np.concatenate([[0], np.cumsum(np.bincount(keys, minlength=n))])
 
-    x = (ptr(src), elem[order], dof[order], w[order])
+    x = (ptr(src, n_src), elem[order], dof[order], w[order])
     n_dof = int(dofs.max()) + 1
     key, inv = np.unique(src * n_dof + dof, return_inverse=True)
     mw = np.bincount(inv, weights=w, minlength=key.size)
     ms, md = key // n_dof, key % n_dof
-    m = (ptr(ms), md, mw)
+    m = (ptr(ms, n_src), md, mw)
     by_dof = np.argsort(md, kind="stable")
-    d = (np.concatenate([[0], np.cumsum(np.bincount(md, minlength=n_dof))]), ms[by_dof],
-         mw[by_dof])
+    d = (ptr(md, n_dof), ms[by_dof], mw[by_dof])
     return tuple(np.ascontiguousarray(a) for a in (P, *m, *x, *d))
 
 

@@ -59,9 +59,9 @@ DENSE_LU_MAX = 1300
 
 #: default tolerance of the Krylov solves. scipy's GMRES (1.10) stops on the preconditioned
 #: residual |P r| <= rtol |P b|; with P a factorisation of (nearly) the same system that is
-#: about the relative error of the solution, the velocity and tension, where the true
-#: residual |r| / |b| is 1e3-1e5 times smaller (measured at 642 nodes, the paper's set-up:
-#: 1e-11-1e-13 at rtol 1e-8, 4e-7-8e-7 at 1e-6). A relative velocity error ε moves the nodes
+#: about the relative error of the solution, the velocity and tension, and the true residual
+#: |r| / |b| can be much smaller (measured at 642 nodes, the paper's set-up, dense LU:
+#: 4e-13-7e-11 at rtol 1e-8, 2e-7-8e-7 at 1e-6). A relative velocity error ε moves the nodes
 #: by ε times the step's own displacement, at most ≈ 0.5 R0 (γ̇Δt ≤ 0.25 across a vesicle
 #: of extent 2 R0): at 1e-6 that is 5e-7 R0, below 1 % of the tightest step tolerance used
 #: (6.25e-5) and 0.1 % of the default ones. 1e-8 solved 100x tighter than that for ≈ 1.5x
