@@ -47,11 +47,17 @@ def oblate_model():
     ("time", "dt", 0.0, "dt"),
     ("model", "height", -0.5, "height"),
     ("stop", "after_transition", -1.0, "after_transition"),
+    ("model", "tangential_motion", 1.5, "tangential_motion"),
 ])
 def test_scene_rejects_bad_input(section, key, value, match):
     extra = {"wall": True} if key == "height" else {}
     with pytest.raises(SceneError, match=match):
         small_scene(**{section: {key: value, **extra}})
+
+
+def test_scene_refuses_tangential_motion_without_a_nodal_tension_space():
+    with pytest.raises(SceneError, match="not available for fem-p2"):
+        small_scene(model={"operator": "fem-p2", "tangential_motion": 1.0})
 
 
 def test_scene_unknown_keys_and_toml_round_trip(tmp_path):
@@ -365,6 +371,55 @@ def test_operators_with_and_without_wall_run_and_are_divergence_free(tmp_path, o
     D = vf.state.divergence
     scale = np.abs(D).sum(axis=1).max() * np.abs(vf.velocity).max()
     assert np.abs(D @ vf.velocity.ravel()).max() < 100 * rtol * scale
+
+
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "loop"])
+def test_node_velocity_keeps_the_normal_and_gradient_parts_and_drops_the_circulation(
+        operator, rng):
+    """With tangential_motion λ = 1 the surface points move with the membrane velocity less
+    the divergence-free part of its tangential velocity: the normal velocity at every surface
+    point is the membrane's (to round-off, with the same vertex normals), a translation is
+    kept exactly, λ = 0 is the Lagrangian motion (no node velocity), and on a spheroid of
+    revolution a gradient field (∇s x, the tangential part of e_x) is kept and a spin about
+    the axis (divergence-free) is dropped, both up to errors that converge at least at
+    first order (the P1 gradient's order; measured 1.4-1.9 from 162 to 642 nodes) and stay
+    below the mesh size."""
+    from vesifem.dynamics.regularize import vertex_normals
+    from vesifem.loop import subdivision_sphere
+
+    axes = np.array([0.8, 0.8, 1.5])
+    errors = []
+    for level in (2, 3):
+        m = subdivision_sphere(level)
+        op = make_operator(operator, m)
+        X = op.fit_control_points(np.asarray(m.points) * axes)
+        state = op.evaluate(X)
+        S = op.surface_points(X)
+        nrm = vertex_normals(S, np.asarray(m.triangles), m.n_points)
+        model = VesicleModel(op, tangential_motion=1.0)
+
+        def moved(u):
+            return op.values_at_nodes(model.node_velocity(X, op.coefficients_from_values(u),
+                                                          state))
+
+        assert VesicleModel(op).node_velocity(X, X, state) is None
+        u = rng.normal(size=S.shape)
+        assert np.allclose(np.einsum("ij,ij->i", moved(u), nrm),
+                           np.einsum("ij,ij->i", u, nrm), atol=1e-12)
+        U = np.array([0.3, -0.2, 0.1])
+        assert np.allclose(moved(np.tile(U, (m.n_points, 1))), U, atol=1e-12)
+        exact = S / axes**2
+        exact /= np.linalg.norm(exact, axis=1)[:, None]
+        grad_x = np.array([1.0, 0.0, 0.0]) - exact[:, :1] * exact
+        spin = np.cross([0.0, 0.0, 1.0], S)
+        e = np.asarray(m.topology.edges)
+        h = np.linalg.norm(S[e[:, 1]] - S[e[:, 0]], axis=1).mean()
+        errors.append((h, np.linalg.norm(moved(grad_x) - grad_x) / np.linalg.norm(grad_x),
+                       np.linalg.norm(moved(spin)) / np.linalg.norm(spin)))
+    (h2, g2, s2), (h3, g3, s3) = errors
+    for coarse, fine in ((g2, g3), (s2, s3)):
+        assert np.log(coarse / fine) / np.log(h2 / h3) >= 1.0
+        assert fine < h3
 
 
 def test_transition_time_interpolation():

@@ -8,6 +8,7 @@ from vesifem.analysis.bending import ellipsoid_meshes
 from vesifem.dynamics.regularize import (
     edge_weights,
     project_area_volume,
+    smooth_surface_points,
     tangential_smoothing,
     vertex_normals,
 )
@@ -233,3 +234,38 @@ def test_the_initial_spheroid_mesh_is_smoothed_on_the_exact_spheroid(kind, order
     assert measures(smooth.points, smooth.triangles).reduced_volume == pytest.approx(v,
                                                                                      abs=1e-9)
 
+
+
+def test_loop_smoothing_moves_the_limit_surface_along_itself():
+    """Smoothing a Loop surface moves its limit vertices on the limit surface: one pass at
+    the scenes' fraction (β = regularize × dt = 2 × 0.05) changes the bending energy by less
+    than the limit surface's own discretisation error in the energy (against the exact
+    spheroid's, :func:`~vesifem.geometry.spheroid.spheroid_energy`), and keeps the limit
+    vertices on the spheroid to within the limit surface's distance from it. (Smoothing the
+    control points instead changed the energy by 7× that error and moved the vertices off by
+    1.7× that distance: measured, see :func:`smooth_surface_points`.)"""
+    import vesifem
+    from vesifem.geometry import spheroid_for_reduced_volume
+    from vesifem.geometry.spheroid import spheroid_energy
+    from vesifem.loop import subdivision_sphere
+
+    axes = spheroid_for_reduced_volume(0.635, "prolate")
+    m = subdivision_sphere(3)
+    P = np.asarray(m.points) * axes
+    # a twist about the axis and a shear along it, then back onto the spheroid: the same
+    # shape on a distorted mesh (edge-length ratio 6.7)
+    ang = 0.6 * P[:, 2] / axes[2]
+    P = np.stack([np.cos(ang) * P[:, 0] - np.sin(ang) * P[:, 1],
+                  np.sin(ang) * P[:, 0] + np.cos(ang) * P[:, 1],
+                  P[:, 2] + 0.15 * axes[2] * P[:, 0]], axis=1)
+    P /= np.sqrt(((P / axes) ** 2).sum(axis=1))[:, None]
+    op = vesifem.make_operator("loop", m)
+    X = op.fit_control_points(P)
+    pos = op.quadrature_points(X)[0]
+    off_surface = np.abs(np.sqrt(((pos / axes) ** 2).sum(axis=1)) - 1.0).max()
+    e_disc = abs(op.energy(X) - spheroid_energy(axes[0], axes[2]))
+    Y = smooth_surface_points(op, X, 0.1)
+    S = op.surface_points(Y)
+    assert np.abs(S - P).max() > 1e-3  # the vertices did move
+    assert abs(op.energy(Y) - op.energy(X)) < e_disc
+    assert np.abs(np.sqrt(((S / axes) ** 2).sum(axis=1)) - 1.0).max() < off_surface

@@ -127,8 +127,9 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
     4.709; difference at 642 nodes 0.140 (3.0 %) against the bound 0.251. (Loop is
     linearised with its own Hessian; before, SBDF2 was unstable with Loop at 642 control
     points and this set-up did not transition by γ̇t = 6.) Loop runs to γ̇t = 7: at 642
-    control points its run ends at γ̇t ≈ 8.1 (a tip control point pulled toward the wall,
-    the open mesh-quality defect of Loop; README)."""
+    control points its run ends at γ̇t ≈ 8.1 (its Lagrangian control mesh shears in
+    tank-treading until the fixed step no longer resolves it, the open defect of Loop;
+    README)."""
     tts = {}
     for op in ("loop", "fem-p1-lumped"):
         for level in (2, 3):

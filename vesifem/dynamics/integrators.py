@@ -1,8 +1,9 @@
 """Time integrators: ``step(model, state, dt, method) -> (VesicleState, StepInfo)``.
 
 All schemes advance the operator's points with the membrane velocity (nodes advect with the
-fluid; Loop control points with the velocity coefficients). ``dt`` is in simulation time
-(units ηR0³/κ).
+fluid; Loop control points with the velocity coefficients), less the tangential part that
+``tangential_motion`` removes (:attr:`~vesifem.dynamics.model.VelocityField.advection`).
+``dt`` is in simulation time (units ηR0³/κ).
 
 * ``euler``: X_{n+1} = X_n + dt v(X_n) (first order).
 * ``rk2``: Heun's method, X* = X_n + dt v(X_n), X_{n+1} = X_n + dt/2 [v(X_n) + v(X*)].
@@ -132,7 +133,7 @@ class Euler(Integrator):
 
     def step(self, model, state, dt, options):
         f0 = model.solve(state.points, state.tension)
-        new = _advance(state, state.points + dt * f0.velocity, f0.tension, dt)
+        new = _advance(state, state.points + dt * f0.advection, f0.tension, dt)
         return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual,
                              timings=_sum_timings(f0))
 
@@ -143,8 +144,8 @@ class Heun(Integrator):
     def step(self, model, state, dt, options):
         X = state.points
         f0 = model.solve(X, state.tension)
-        f1 = model.solve(X + dt * f0.velocity, f0.tension)
-        new = _advance(state, X + 0.5 * dt * (f0.velocity + f1.velocity), f1.tension, dt)
+        f1 = model.solve(X + dt * f0.advection, f0.tension)
+        new = _advance(state, X + 0.5 * dt * (f0.advection + f1.advection), f1.tension, dt)
         return new, StepInfo(f0, f0.gmres_iterations + f1.gmres_iterations,
                              max(f0.gmres_residual, f1.gmres_residual),
                              timings=_sum_timings(f0, f1))
@@ -157,8 +158,8 @@ class Trapezoidal(Integrator):
         X = state.points
         f0 = model.solve(X, state.tension)
         iters, res = f0.gmres_iterations, f0.gmres_residual
-        scale = max(float(np.abs(dt * f0.velocity).max()), 1e-300)
-        Xk = X + dt * f0.velocity
+        scale = max(float(np.abs(dt * f0.advection).max()), 1e-300)
+        Xk = X + dt * f0.advection
         gamma = f0.tension
         fields = [f0]
         inc = np.inf
@@ -169,7 +170,7 @@ class Trapezoidal(Integrator):
             iters += fk.gmres_iterations
             res = max(res, fk.gmres_residual)
             gamma = fk.tension
-            Xn = X + 0.5 * dt * (f0.velocity + fk.velocity)
+            Xn = X + 0.5 * dt * (f0.advection + fk.advection)
             inc = float(np.abs(Xn - Xk).max()) / scale
             Xk = Xn
             if not np.isfinite(inc) or inc < options.trap_tol:
@@ -189,7 +190,7 @@ class SemiImplicit(Integrator):
 
     def step(self, model, state, dt, options):
         f0 = model.solve_semi_implicit(state.points, dt, state.tension)
-        new = _advance(state, state.points + dt * f0.velocity, f0.tension, dt)
+        new = _advance(state, state.points + dt * f0.advection, f0.tension, dt)
         return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual, timings=f0.timings)
 
 
@@ -248,7 +249,7 @@ class SBDF2(Integrator):
         Xs = (1.0 + w) * X0 - w * np.asarray(X1)
         Y = a * ((1.0 + w) * X0 - (w * w / (1.0 + w)) * np.asarray(X1))
         f = model.solve_semi_implicit(Xs, dt, state.tension, weight=a, displacement=Y - Xs)
-        X = Y + (a * dt) * f.velocity
+        X = Y + (a * dt) * f.advection
         info = StepInfo(f, f.gmres_iterations, f.gmres_residual, timings=f.timings)
         if len(state.past) >= 2:
             t2, X2 = state.past[1]

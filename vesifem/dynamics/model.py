@@ -36,6 +36,7 @@ from vesifem import linalg
 from vesifem.bem import BemOptions
 from vesifem.bem.backends import SingleLayerOperator, make_single_layer
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
+from vesifem.dynamics.regularize import vertex_normals
 from vesifem.dynamics.semi_implicit import (
     LaggedFactorisation,
     SaddleSystem,
@@ -95,6 +96,8 @@ class VelocityField:
         gmres_iterations, gmres_residual: of the tension solve.
         timings: seconds spent in "bending", "bem", "tension".
         pressure: the volume constraint's multiplier p (0 without it).
+        node_velocity: (N, 3) the velocity the operator's points move with
+            (:meth:`VesicleModel.node_velocity`; None: ``velocity``, the Lagrangian motion).
     """
 
     velocity: np.ndarray
@@ -107,6 +110,12 @@ class VelocityField:
     gmres_residual: float
     timings: dict = field(default_factory=dict)
     pressure: float = 0.0
+    node_velocity: np.ndarray | None = None
+
+    @property
+    def advection(self) -> np.ndarray:
+        """(N, 3) the velocity the integrators move the operator's points with."""
+        return self.velocity if self.node_velocity is None else self.node_velocity
 
 
 class VesicleModel:
@@ -135,6 +144,8 @@ class VesicleModel:
             near-field LU beyond (:mod:`vesifem.dynamics.semi_implicit`).
         tension_near_field_min: the explicit schemes' tension solve gets the near-field
             preconditioner beyond this many nodes.
+        tangential_motion: λ in [0, 1] of :meth:`node_velocity` (0: the points move with
+            the membrane).
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
@@ -142,7 +153,8 @@ class VesicleModel:
                  area_relaxation: float = 0.0,
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
                  volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX,
-                 tension_near_field_min: int = TENSION_NEAR_FIELD_MIN):
+                 tension_near_field_min: int = TENSION_NEAR_FIELD_MIN,
+                 tangential_motion: float = 0.0):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
@@ -161,6 +173,9 @@ class VesicleModel:
         self.reference_volume: float | None = None
         self.dense_lu_max = int(dense_lu_max)
         self.tension_near_field_min = int(tension_near_field_min)
+        if not 0.0 <= tangential_motion <= 1.0:
+            raise ValueError(f"tangential_motion must lie in [0, 1], got {tangential_motion}")
+        self.tangential_motion = float(tangential_motion)
         dense = self.bem.n_dofs <= self.dense_lu_max
         self.preconditioner = LaggedFactorisation(
             factorise=dense_lu if dense else near_field_lu,
@@ -219,6 +234,53 @@ class VesicleModel:
                 np.concatenate([r, [rV]]))
 
     # -- the velocity --------------------------------------------------------------------------
+    def node_velocity(self, X: np.ndarray, v: np.ndarray,
+                      state: SurfaceState) -> np.ndarray | None:
+        """The velocity the points move with: the membrane velocity less the fraction λ =
+        ``tangential_motion`` of the rotational part of its tangential velocity (None for
+        λ = 0: the membrane velocity itself).
+
+        The membrane is a two-dimensional fluid: where its points sit on the surface is a
+        choice of the discretisation, and only the normal velocity changes the shape. At the
+        surface points u = values(v) (nodes; Loop: the limit vertices), with U = ∫u dS/A the
+        mean velocity and n the area-weighted vertex normals, the tangential part
+        t = (I - n nᵀ)(u - U) splits (Helmholtz-Hodge) into a gradient ∇sφ, Δsφ = ∇s·t
+        (weak form with the operator's stiffness and divergence, φ from the tension space),
+        and a divergence-free rest, the circulation of tank-treading that shears a
+        Lagrangian mesh. The points move with u - λ (t - (I - n nᵀ)∇sφ): the normal velocity,
+        the translation and the area-changing part of the tangential motion are kept (the
+        mesh's elements change area as the membrane's do), the circulation is not. The
+        shape, the tension and every diagnostic are those of the membrane velocity.
+
+        Args:
+            X: (N, 3) the operator's points.
+            v: (N, 3) membrane velocity coefficients.
+            state: the operator's surface state at X (mass, divergence).
+        """
+        lam = self.tangential_motion
+        if lam == 0.0:
+            return None
+        op = self.op
+        if op.tension_nodes.size != op.n_nodes:
+            raise ValueError("tangential_motion needs the tension space to be the velocity "
+                             "space (fem-p1, fem-p1-lumped, loop)")
+        S = op.surface_points(X)
+        u = op.values_at_nodes(v)
+        w = np.asarray(state.mass @ np.ones(state.mass.shape[0]))
+        mean = (w @ v) / w.sum()  # ∫ v dS / A: the basis is a partition of unity
+        nrm = vertex_normals(S, np.asarray(op.mesh.triangles), S.shape[0])
+
+        def tangential(a: np.ndarray) -> np.ndarray:
+            return a - np.einsum("ij,ij->i", a, nrm)[:, None] * nrm
+
+        t = tangential(u - mean)
+        div = state.divergence @ op.coefficients_from_values(t).ravel()  # ∫ q ∇s·t dS
+        K = sp.csr_matrix(op.stiffness(X))  # ∫ ∇s N_a · ∇s N_b dS (tension space = nodes)
+        phi = np.zeros(K.shape[0])
+        phi[1:] = sla.spsolve(sp.csc_matrix(K[1:, 1:]), -div[1:])  # Kφ = -div, up to a constant
+        grad = tangential(op.values_at_nodes(state.tension_force(phi)))  # ∇sφ at the points
+        return v - lam * op.coefficients_from_values(t - grad)
+
     def solve(self, X: np.ndarray, gamma0: np.ndarray | None = None,
               state: SurfaceState | None = None) -> VelocityField:
         """Velocity, tension and forces at points ``X`` (see the module docstring).
@@ -271,7 +333,8 @@ class VesicleModel:
         return VelocityField(v, u, lam[:nt].copy(), state.force, f_gamma, state, r.iterations,
                              r.residual, {"bending": t1 - t0, "bem": t2 - t1,
                                           "tension": t3 - t2},
-                             float(lam[nt]) if nc > nt else 0.0)
+                             float(lam[nt]) if nc > nt else 0.0,
+                             self.node_velocity(X, v, state))
 
     def _tension_preconditioner(self, G: SingleLayerOperator, D: sp.csr_matrix,
                                 mass: MassSolver) -> sla.LinearOperator:
@@ -342,7 +405,8 @@ class VesicleModel:
                              r.iterations, r.residual,
                              {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2,
                               "factorised": float(fresh)},
-                             float(lam[nt]) if lam.size > nt else 0.0)
+                             float(lam[nt]) if lam.size > nt else 0.0,
+                             self.node_velocity(X, v, state))
 
     def _saddle_system(self, X: np.ndarray, wdt: float) -> tuple[SaddleSystem, SurfaceState,
                                                                   np.ndarray, tuple]:

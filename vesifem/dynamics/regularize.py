@@ -91,7 +91,6 @@ def equilateral_length(points: np.ndarray, corners: np.ndarray) -> float:
 
 
 def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
-                         surface: np.ndarray | None = None,
                          length_equalisation: float = 0.0,
                          length_repulsion: float = 0.0) -> np.ndarray:
     """One tangential smoothing pass (see the module docstring).
@@ -107,10 +106,9 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
 
     Args:
         mesh: topology (the operator's mesh; for Loop the control mesh).
-        X: (N, 3) points to move (nodes, or Loop control points).
+        X: (N, 3) points to move: points on the surface (nodes, Loop's limit vertices; see
+            :func:`smooth_surface_points` for an operator's points).
         beta: relaxation fraction in (0, 1].
-        surface: (N, 3) surface positions used for the normals (Loop: the limit points);
-            defaults to X.
         length_equalisation: ε in [0, 1), the weight of the spring (0: umbrella).
         length_repulsion: ρ in [0, 1], how far the spring pushes short edges apart (0:
             one-sided; :func:`edge_weights`).
@@ -122,7 +120,6 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     if not 0.0 <= length_repulsion <= 1.0:
         raise ValueError(f"length repulsion must lie in [0, 1], got {length_repulsion}")
     X = np.asarray(X, dtype=np.float64)
-    S = X if surface is None else np.asarray(surface, dtype=np.float64)
     corners = np.asarray(mesh.corners)
     e = np.asarray(mesh.topology.edges)
     n = mesh.n_points
@@ -142,7 +139,7 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     verts = cnt > 0
     a[verts] /= cnt[verts, None]
     u[verts] /= cnt[verts, None]
-    nv = vertex_normals(S, corners, n)  # the corners' normals (edge nodes handled below)
+    nv = vertex_normals(X, corners, n)  # the corners' normals (edge nodes handled below)
     an = np.einsum("ij,ij->i", a, nv)
     t = u - np.einsum("ij,ij->i", u, nv)[:, None] * nv
     ell2 = np.where(verts, len2 / np.maximum(cnt, 1), 1.0)
@@ -157,6 +154,32 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
         Y[m] = (0.5 * (Y[i] + Y[j]) + on[:, None] * nm
                 + (1.0 - beta) * (o - on[:, None] * nm))
     return Y
+
+
+def smooth_surface_points(op, X: np.ndarray, beta: float, length_equalisation: float = 0.0,
+                          length_repulsion: float = 0.0) -> np.ndarray:
+    """One :func:`tangential_smoothing` pass of an operator's surface points.
+
+    The pass moves the points on the surface (:meth:`~vesifem.operators.SurfaceOperator.
+    surface_points`) and returns the operator's points whose surface points they are
+    (:meth:`~vesifem.operators.SurfaceOperator.fit_control_points`): for the finite elements
+    the nodes themselves, for Loop the control points refitted to the moved limit vertices.
+    Smoothing Loop's control points instead moves its limit surface in the normal direction
+    (an umbrella of the control polygon smooths the limit surface, as a subdivision step
+    does): measured on the 642-point v = 0.635 prolate with a twisted, sheared mesh, one pass
+    at β = 0.1 changed the bending energy by -2.9e-2 (control points) against 7.5e-5 (limit
+    vertices), where the surface's own discretisation error in the energy is 4.1e-3
+    (``tests/test_regularize.py``).
+
+    Args:
+        op: the operator (:class:`~vesifem.operators.SurfaceOperator`).
+        X: (N, 3) its points (nodes or control points).
+        beta, length_equalisation, length_repulsion: as :func:`tangential_smoothing`.
+    """
+    S = tangential_smoothing(op.mesh, op.surface_points(X), beta,
+                             length_equalisation=length_equalisation,
+                             length_repulsion=length_repulsion)
+    return op.fit_control_points(S)
 
 
 def restore_area_volume(X: np.ndarray, measure, area0: float | None, volume0: float | None,

@@ -199,7 +199,7 @@ def _model_kwargs(scene: Scene) -> dict[str, Any]:
     m = scene.model
     return dict(viscosity=m.viscosity, gmres_rtol=m.gmres_rtol,
                 area_relaxation=m.area_relaxation, volume_constraint=m.volume_constraint,
-                bem_options=scene.bem_options())
+                bem_options=scene.bem_options(), tangential_motion=m.tangential_motion)
 
 
 def _build(scene: Scene) -> tuple[SurfaceMesh, SurfaceOperator]:

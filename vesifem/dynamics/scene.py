@@ -31,6 +31,10 @@ Example (demos/scenes/wall_shear.toml)::
     length_repulsion = 1.0   # in [0, 1]: how far that spring pushes short edges apart
                              # (0 = one-sided: pulls long edges in only; 1 = two-sided down
                              # to half the rest length)
+    tangential_motion = 0.0  # in [0, 1]: the fraction of the velocity's tangential part
+                             # (relative to the mean velocity) the points do not follow
+                             # (0 = Lagrangian; 1 = normal motion and the mean translation;
+                             # VesicleModel.node_velocity)
     flip_angle = 20.0        # after an accepted step whose smallest triangle angle (degrees)
                              # is below this, flip the non-Delaunay edges (P1 operators;
                              # vesifem.geometry.flips), 0 = off
@@ -148,6 +152,7 @@ class ModelSpec:
     regularize: float = 0.0
     length_equalisation: float = 0.0
     length_repulsion: float = 1.0
+    tangential_motion: float = 0.0
     flip_angle: float = 0.0
 
 
@@ -305,6 +310,12 @@ class Scene:
             raise SceneError("[model] length_equalisation must lie in [0, 1)")
         if not 0.0 <= m.length_repulsion <= 1.0:
             raise SceneError("[model] length_repulsion must lie in [0, 1]")
+        if not 0.0 <= m.tangential_motion <= 1.0:
+            raise SceneError("[model] tangential_motion must lie in [0, 1]")
+        if m.tangential_motion > 0 and operator_traits(m.operator).mesh_order != 1:
+            raise SceneError(f"[model] tangential_motion > 0 is not available for "
+                             f"{m.operator}: its potential lives in the tension space, which "
+                             "must be the velocity space (fem-p1, fem-p1-lumped, loop)")
         if not 0.0 <= m.flip_angle < 60.0:
             raise SceneError("[model] flip_angle must lie in [0, 60) degrees (0 = off)")
         if m.flip_angle > 0 and not operator_traits(m.operator).edge_flips:

@@ -24,7 +24,7 @@ from vesifem.dynamics.integrators import StepInfo, StepOptions, integrator
 from vesifem.dynamics.integrators import step as integrate
 from vesifem.dynamics.model import VesicleModel
 from vesifem.dynamics.monitor import Monitor, SimulationError, as_fault
-from vesifem.dynamics.regularize import restore_area_volume, tangential_smoothing
+from vesifem.dynamics.regularize import restore_area_volume, smooth_surface_points
 from vesifem.dynamics.state import VesicleState
 
 
@@ -83,9 +83,8 @@ class Stepper:
         c = self.corrections
         op = self.op
         if c.smoothing > 0:
-            X = tangential_smoothing(op.mesh, X, c.smoothing * dt, surface=op.surface_points(X),
-                                     length_equalisation=c.length_equalisation,
-                                     length_repulsion=c.length_repulsion)
+            X = smooth_surface_points(op, X, c.smoothing * dt, c.length_equalisation,
+                                      c.length_repulsion)
         if c.area0 is not None or c.volume0 is not None:
             X = restore_area_volume(X, op.conserved_measures, c.area0, c.volume0)
         return X
