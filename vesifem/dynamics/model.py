@@ -234,8 +234,8 @@ class VesicleModel:
                 np.concatenate([r, [rV]]))
 
     # -- the velocity --------------------------------------------------------------------------
-    def node_velocity(self, X: np.ndarray, v: np.ndarray,
-                      state: SurfaceState) -> np.ndarray | None:
+    def node_velocity(self, X: np.ndarray, v: np.ndarray, state: SurfaceState,
+                      K: sp.spmatrix | None = None) -> np.ndarray | None:
         """The velocity the points move with: the membrane velocity less the fraction λ =
         ``tangential_motion`` of the rotational part of its tangential velocity (None for
         λ = 0: the membrane velocity itself).
@@ -256,6 +256,7 @@ class VesicleModel:
             X: (N, 3) the operator's points.
             v: (N, 3) membrane velocity coefficients.
             state: the operator's surface state at X (mass, divergence).
+            K: (N, N) the operator's stiffness at X, if already assembled.
         """
         lam = self.tangential_motion
         if lam == 0.0:
@@ -275,7 +276,7 @@ class VesicleModel:
 
         t = tangential(u - mean)
         div = state.divergence @ op.coefficients_from_values(t).ravel()  # ∫ q ∇s·t dS
-        K = sp.csr_matrix(op.stiffness(X))  # ∫ ∇s N_a · ∇s N_b dS (tension space = nodes)
+        K = sp.csr_matrix(op.stiffness(X) if K is None else K)  # ∫ ∇sN_a·∇sN_b dS
         phi = np.zeros(K.shape[0])
         phi[1:] = sla.spsolve(sp.csc_matrix(K[1:, 1:]), -div[1:])  # Kφ = -div, up to a constant
         grad = tangential(op.values_at_nodes(state.tension_force(phi)))  # ∇sφ at the points
@@ -406,7 +407,7 @@ class VesicleModel:
                              {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2,
                               "factorised": float(fresh)},
                              float(lam[nt]) if lam.size > nt else 0.0,
-                             self.node_velocity(X, v, state))
+                             self.node_velocity(X, v, state, system.K))
 
     def _saddle_system(self, X: np.ndarray, wdt: float) -> tuple[SaddleSystem, SurfaceState,
                                                                   np.ndarray, tuple]:

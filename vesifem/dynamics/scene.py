@@ -31,10 +31,9 @@ Example (demos/scenes/wall_shear.toml)::
     length_repulsion = 1.0   # in [0, 1]: how far that spring pushes short edges apart
                              # (0 = one-sided: pulls long edges in only; 1 = two-sided down
                              # to half the rest length)
-    tangential_motion = 0.0  # in [0, 1]: the fraction of the velocity's tangential part
-                             # (relative to the mean velocity) the points do not follow
-                             # (0 = Lagrangian; 1 = normal motion and the mean translation;
-                             # VesicleModel.node_velocity)
+    tangential_motion = 0.0  # in [0, 1]: the fraction of the divergence-free (circulating)
+                             # part of the tangential velocity the points do not follow
+                             # (0 = Lagrangian; P1 and Loop only; VesicleModel.node_velocity)
     flip_angle = 20.0        # after an accepted step whose smallest triangle angle (degrees)
                              # is below this, flip the non-Delaunay edges (P1 operators;
                              # vesifem.geometry.flips), 0 = off
