@@ -579,3 +579,38 @@ def test_adaptive_step_rejects_on_its_error_before_checking_the_trial_state(monk
     assert attempts[0].outcome == "error" and attempts[0].dt == pytest.approx(0.1)
     assert attempts[-1].outcome == "accepted" and attempts[-1].dt <= 1e-2
     assert np.asarray(new.points)[:, 1].min() > 0.4
+
+
+def test_the_min_angle_floor_holds_for_the_loop_control_net():
+    """`[stop] min_angle` checks Loop's control net as well as its limit vertices: in long
+    shear runs the net around a valence-5 vertex collapses while the limit vertices stay
+    regular (measured on the demo set-up with tangential_motion = 1: the control net's
+    smallest angle 9.9° → 2.0° over the last five steps before the blow-up, the limit
+    vertices' 10.4°; README). Here one control point of the 162-point sphere is moved 80 % of
+    the way to a neighbour: a sliver of the control net (about 9°) whose limit vertices keep
+    angles above 35°. Finite-element operators have no control net (None): the nodes are
+    the mesh."""
+    from vesifem.dynamics.monitor import Monitor, face_normals, mesh_quality
+    from vesifem.dynamics.scene import StopSpec
+    from vesifem.loop import subdivision_sphere
+
+    m = subdivision_sphere(2)
+    T = np.asarray(m.triangles)
+    op = make_operator("loop", m)
+    X = op.fit_control_points(np.asarray(m.points))
+    edges = np.asarray(m.topology.edges)
+    j = int(edges[(edges == 0).any(axis=1)][0].max())  # a neighbour of vertex 0 (valence 5)
+    X[0] += 0.8 * (X[j] - X[0])
+    S = op.surface_points(X)
+    floor = 15.0
+    assert mesh_quality(S, T)[0] > 2 * floor > 2 * mesh_quality(X, T)[0]
+    for control, faults in ((None, False), (op.control_net, True)):
+        monitor = Monitor(StopSpec(min_angle=floor), False, T, 1.0, 1.0,
+                          face_normals(S, T), lambda P: (1.0, 1.0), control)
+        if faults:
+            with pytest.raises(SimulationError, match="control net") as exc:
+                monitor.accept(S, 1.0, 0.0)
+            assert exc.value.reason == "mesh"
+        else:
+            monitor.accept(S, 1.0, 0.0)  # the limit vertices alone pass
+    assert make_operator("fem-p1-lumped", m).control_net(S) is None

@@ -219,6 +219,13 @@ class SurfaceOperator(abc.ABC):
         """Inverse of :meth:`surface_points` (identity for FE operators)."""
         return self._check(surface_points)
 
+    def control_net(self, surface_points) -> np.ndarray | None:
+        """(N, 3) points of a control net that carries the discretisation besides the
+        surface points, on the mesh's triangles, or None (finite elements: the nodes lie on
+        the surface). What :class:`~vesifem.dynamics.monitor.Monitor` also checks the
+        ``[stop] min_angle`` floor on."""
+        return None
+
     def values_at_nodes(self, coefficients: np.ndarray) -> np.ndarray:
         """Values of a nodal field at :meth:`surface_points` (identity for FE operators)."""
         return np.asarray(coefficients)

@@ -130,10 +130,13 @@ class Monitor:
         normals0: (T, 3) face normals of the reference orientation.
         measure: surface points (N, 3) -> (area, volume) whose drifts are checked (default:
             those of the triangles; a run passes its operator's conserved measures).
+        control: surface points (N, 3) -> the operator's control net on the same triangles,
+            or None (:meth:`~vesifem.operators.SurfaceOperator.control_net`); the
+            ``min_angle`` floor holds for it too.
     """
 
     def __init__(self, stop: StopSpec, wall: bool, triangles: np.ndarray, area0: float,
-                 volume0: float, normals0: np.ndarray, measure=None):
+                 volume0: float, normals0: np.ndarray, measure=None, control=None):
         self.stop = stop
         self.wall = wall
         self.triangles = np.asarray(triangles)
@@ -141,6 +144,7 @@ class Monitor:
         self.area0, self.volume0 = area0, volume0
         self.normals = normals0
         self.measure = measure or (lambda P: area_volume(P, self.triangles))
+        self.control = control or (lambda P: None)
 
     def check_points(self, P: np.ndarray, t: float, vmax: float) -> None:
         """Finite, no blow-up, no inverted triangle (against the last accepted state), above
@@ -183,12 +187,27 @@ class Monitor:
         """All checks on an accepted state; it becomes the orientation reference."""
         self.check_points(P, t, vmax)
         drifts = self.drifts(P, t)
-        floor = self.stop.min_angle
-        if floor > 0:
-            amin, _ = mesh_quality(P, self.corners)
-            if amin < floor:
-                raise SimulationError("mesh", f"smallest triangle angle {amin:.3g} deg below "
-                                      f"[stop] min_angle = {floor:g} (mesh quality: see "
-                                      "[model] flip_angle and regularize)", t)
+        self.check_angles(P, t)
         self.normals = face_normals(P, self.corners)
         return drifts
+
+    def check_angles(self, P: np.ndarray, t: float) -> None:
+        """The fault ``mesh`` when a triangle of the surface points P (N, 3), or of the
+        operator's control net, has an angle below ``[stop] min_angle`` (0: off)."""
+        floor = self.stop.min_angle
+        if floor <= 0:
+            return
+        amin, _ = mesh_quality(P, self.corners)
+        if amin < floor:
+            raise SimulationError("mesh", f"smallest triangle angle {amin:.3g} deg below "
+                                  f"[stop] min_angle = {floor:g} (mesh quality: see "
+                                  "[model] flip_angle and regularize)", t)
+        X = self.control(P)
+        if X is None:
+            return
+        amin, _ = mesh_quality(X, self.corners)
+        if amin < floor:
+            raise SimulationError("mesh", f"smallest angle of the control net {amin:.3g} deg "
+                                  f"below [stop] min_angle = {floor:g} (Loop: its net "
+                                  "distorts around a valence-5 vertex in long shear runs; "
+                                  "README, \"loop in long shear runs\")", t)

@@ -323,7 +323,8 @@ def relax(scene: Scene, op, X: np.ndarray, model_kwargs: dict) -> np.ndarray:
     P = op.surface_points(X)
     area0, volume0 = op.conserved_measures(X)[:2]
     monitor = Monitor(scene.stop, False, op.mesh.triangles, area0, volume0,
-                      face_normals(P, np.asarray(op.mesh.corners)), conserved_measure(op))
+                      face_normals(P, np.asarray(op.mesh.corners)), conserved_measure(op),
+                      op.control_net)
     ts = m.kappa / m.viscosity
     corrections = Corrections(m.regularize * ts, area0, volume0, m.length_equalisation,
                               m.length_repulsion)

@@ -340,7 +340,7 @@ class _Run:
         P = self.op.surface_points(self.state.points)
         monitor = Monitor(scene.stop, m.wall, self.mesh.triangles, h.area0, h.volume0,
                           face_normals(P, np.asarray(self.mesh.corners)),
-                          conserved_measure(self.op))
+                          conserved_measure(self.op), self.op.control_net)
         corrections = Corrections(m.regularize * self.plan.time_scale,
                                   h.area0 if m.area_correction else None,
                                   h.volume0 if m.volume_correction else None,

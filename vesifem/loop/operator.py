@@ -142,6 +142,12 @@ class LoopOperator(SurfaceOperator):
         """Control points whose limit vertices are ``surface_points`` (solves L X = P)."""
         return self._L_lu.solve(self._check(surface_points))
 
+    def control_net(self, surface_points) -> np.ndarray:
+        """The control points of the limit vertices ``surface_points``: in long shear runs
+        their net distorts around a valence-5 vertex well before the limit vertices do
+        (README, "`loop` in long shear runs")."""
+        return self.fit_control_points(surface_points)
+
     def values_at_nodes(self, coefficients: np.ndarray) -> np.ndarray:
         return self.L @ np.asarray(coefficients)
 
