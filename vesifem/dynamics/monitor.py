@@ -154,8 +154,9 @@ class Monitor:
             raise SimulationError("nan", "NaN or infinite node coordinates or velocity", t)
         if vmax > st.max_velocity:
             raise SimulationError("blow-up", f"velocity {vmax:.3g} exceeds max_velocity "
-                                  f"{st.max_velocity:g}: numerical blow-up (reduce dt or use "
-                                  "the semi-implicit integrator)", t)
+                                  f"{st.max_velocity:g}: numerical blow-up (an explicit scheme: "
+                                  "reduce dt or use a semi-implicit integrator; a semi-implicit "
+                                  "one: a degenerating mesh, see [stop] min_angle)", t)
         n = face_normals(P, self.corners)
         flipped = np.einsum("ij,ij->i", n, self.normals) <= 0
         if flipped.any():
