@@ -71,11 +71,13 @@ def test_corrected_backend_agrees_with_the_dense_quadrature(kind):
 @needs_fmm
 @pytest.mark.parametrize("kind", ["sphere", "wall"])
 def test_fmm_backend_equals_the_corrected_one(kind):
-    """Same point sum, same correction: the two backends differ by the FMM's precision."""
+    """Same point sum, same correction: the two backends differ by the FMM's precision (the
+    corrected matrix stored in float64 here; its float32 rounding has its own test)."""
     m, P, f = _case(3, kind)
     surf = BemSurface.from_mesh(m)
     wall = kind == "wall"
-    a = make_single_layer(surf, P, wall, 1.0, BemOptions(backend="corrected")).apply(f)
+    a = make_single_layer(surf, P, wall, 1.0, BemOptions(backend="corrected",
+                                                         single_precision=False)).apply(f)
     b = make_single_layer(surf, P, wall, 1.0,
                           BemOptions(backend="fmm", fmm_eps=1e-10)).apply(f)
     assert np.abs(a - b).max() < 1e-8 * np.abs(a).max()
@@ -84,12 +86,26 @@ def test_fmm_backend_equals_the_corrected_one(kind):
 def test_matrix_free_corrected_equals_its_stored_matrix():
     m, P, f = _case(2, "wall")
     surf = BemSurface.from_mesh(m)
-    stored = make_single_layer(surf, P, True, 1.0, BemOptions(backend="corrected"))
+    stored = make_single_layer(surf, P, True, 1.0, BemOptions(backend="corrected",
+                                                              single_precision=False))
     free = make_single_layer(surf, P, True, 1.0,
                              BemOptions(backend="corrected", kernel_bytes_max=0))
     assert free.dense() is None and stored.dense() is not None
     a, b = stored.apply(f), free.apply(f)
     assert np.abs(a - b).max() < 1e-12 * np.abs(a).max()
+
+
+def _single_and_double(backend: str):
+    """The density, the backend stored in single and in double precision (162-node oblate
+    near the wall) and their two matrices (float32, float64: asserted)."""
+    m, P, f = _case(2, "wall")
+    surf = BemSurface.from_mesh(m)
+    single = make_single_layer(surf, P, True, 1.0, BemOptions(backend=backend))
+    double = make_single_layer(surf, P, True, 1.0,
+                               BemOptions(backend=backend, single_precision=False))
+    A32, A64 = single.dense(), double.dense()
+    assert A32.dtype == np.float32 and A64.dtype == np.float64
+    return f, single, double, A32, A64
 
 
 def test_single_precision_dense_backend_applies_its_entries_exactly(rng):
@@ -98,13 +114,7 @@ def test_single_precision_dense_backend_applies_its_entries_exactly(rng):
     (|G32 - G64| <= 2^-24 |G64| entry by entry, the float32 rounding bound), the apply is
     the product with exactly those entries (to double rounding, so GMRES sees a linear
     map), and the matrix takes half the memory."""
-    m, P, f = _case(2, "wall")
-    surf = BemSurface.from_mesh(m)
-    single = make_single_layer(surf, P, True, 1.0, BemOptions(backend="dense"))
-    double = make_single_layer(surf, P, True, 1.0,
-                               BemOptions(backend="dense", single_precision=False))
-    G32, G64 = single.dense(), double.dense()
-    assert G32.dtype == np.float32 and G64.dtype == np.float64
+    f, single, double, G32, G64 = _single_and_double("dense")
     assert (np.abs(G32.astype(np.float64) - G64) <= 2.0**-24 * np.abs(G64)).all()
     assert single.memory_bytes * 2 == double.memory_bytes
     g = rng.normal(size=f.shape)
@@ -112,6 +122,41 @@ def test_single_precision_dense_backend_applies_its_entries_exactly(rng):
     scale = np.abs(G32).max() * np.abs(f - 3 * g).sum()
     assert np.abs(single.apply(f - 3 * g) - exact).max() < 1e-15 * scale
     assert np.abs(single.apply(f) - 3 * single.apply(g) - exact).max() < 1e-15 * scale
+
+
+def test_single_precision_corrected_backend_rounds_as_a_float32_sum(rng):
+    """The corrected backend stores point sum plus correction in float32 like the dense one:
+    each entry is the point-sum kernel p rounded, then the k per-element corrections c_1..c_k
+    of its pairs added one by one in float32, so by the recursive-summation bound (Higham,
+    Accuracy and Stability of Numerical Algorithms, 2nd ed., eq. 4.4, with the first
+    rounding of p) |K32 - K64| <= γ_{k+1} (|p| + Σ|c_l|), γ_n = n u / (1 - n u), u = 2^-24;
+    the apply uses exactly those entries; the matrix takes half the bytes of the float64
+    one; and ``kernel_fits`` counts 4 bytes per entry (10242 nodes fit the default 4 GiB in
+    float32, not in float64)."""
+    from vesifem.bem.backends import kernel_fits
+    from vesifem.bem.point_sum import kernel_matrix, pair_add_dense
+
+    f, single, _, K32, K64 = _single_and_double("corrected")
+    L, pairs = single.layer, single.pairs
+    dofs, ndofs = L.data[1], L.data[2]
+    point = np.empty(K64.shape)
+    kernel_matrix(L.green, L.targets, single.sources, single.weights, True, L.scale, point)
+    magnitude = np.abs(point)
+    pair_add_dense(pairs.ptr, pairs.elem, dofs, ndofs, np.abs(single.correction_blocks),
+                   magnitude)
+    adds = np.zeros(K64.shape)
+    pair_add_dense(pairs.ptr, pairs.elem, dofs, ndofs,
+                   np.ones_like(single.correction_blocks), adds)
+    u = 2.0**-24
+    gamma = (adds + 1) * u / (1 - (adds + 1) * u)
+    err = np.abs(K32.astype(np.float64) - K64)
+    assert (err <= gamma * magnitude).all()
+    assert err.max() > 0  # (really rounded)
+    assert K32.nbytes * 2 == K64.nbytes
+    exact = (K32.astype(np.float64) @ f.ravel()).reshape(-1, 3)
+    assert np.abs(single.apply(f) - exact).max() < 1e-15 * np.abs(K32).max() * np.abs(f).sum()
+    assert kernel_fits(10242, BemOptions())
+    assert not kernel_fits(10242, BemOptions(single_precision=False))
 
 
 def test_bad_bem_settings_are_refused():

@@ -257,6 +257,45 @@ def test_dropped_sparse_factorisations_free_their_memory():
     assert growth < two, (growth, two)
 
 
+def test_a_replaced_factorisation_is_released_before_its_successor_is_made():
+    """When a factorisation is retired (its excess iterations paid for a new one) or
+    discarded (a failed stale solve), the policy lets go of it before it makes the next:
+    two are never alive at once for one step size. At 10242 nodes each near-field MUMPS
+    factorisation holds ≈ 1.5 GB; holding the old one while the new one was made raised a
+    three-step run's peak from 6.5 to 7.4 GiB (measured, 2026-12-20). Counted by weak
+    references to the solve objects the factoriser returns, at the moment it is called."""
+    import gc
+    import weakref
+
+    alive: weakref.WeakSet = weakref.WeakSet()
+    seen: list[int] = []
+
+    class _Solve:
+        def __call__(self, r):
+            return r
+
+    def factorise(system):
+        gc.collect()
+        seen.append(len(alive))
+        solve = _Solve()
+        alive.add(solve)
+        return solve
+
+    pre = LaggedFactorisation(factorise=factorise, cost=lambda size: 5.0)
+    system = _System()
+    P, fresh = pre.preconditioner(system, 0.1)
+    assert fresh
+    pre.record(3)  # the baseline
+    pre.record(20)  # 17 iterations beyond it: more than the price, retired
+    del P  # (what the solver holds of it ends with its step)
+    P, fresh = pre.preconditioner(system, 0.1)
+    assert fresh
+    pre.discard_current()  # a failed stale solve
+    del P
+    _, fresh = pre.preconditioner(system, 0.1)
+    assert fresh and seen == [0, 0, 0]
+
+
 def test_a_krylov_budget_counts_iterations_across_restarts():
     """``linalg.gmres(budget=k)`` abandons a solve at its (k+1)-th inner iteration whatever
     the restart length (info BUDGET_SPENT, no iterate), and leaves a solve that converges

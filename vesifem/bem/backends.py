@@ -17,8 +17,9 @@ Backends:
 * :class:`CorrectedBackend` - a point sum over the density points (N² kernel evaluations,
   against 3·N·T ≈ 6 N² for the full quadrature) plus a sparse *near-field correction*: for the
   elements within ``correction_ratio`` diameters of a target, the exact element integral
-  minus the point-sum terms it replaces. The point-sum kernel matrix is stored where it fits
-  (``kernel_bytes_max``), else evaluated matrix-free at every apply.
+  minus the point-sum terms it replaces. Point sum and correction are stored as one matrix
+  where it fits (``kernel_bytes_max``; single precision as the dense backend's), else the
+  kernels are evaluated matrix-free at every apply.
 * :class:`FmmBackend` - the same point sum by the fast multipole method (fmm3dpy, ``fmm_eps``):
   free space by one Stokes FMM; the wall by the half-space representation of Gimbutas,
   Greengard & Veerapaneni (J. Fluid Mech. 776, R1, 2015): Blake's tensor is
@@ -135,6 +136,24 @@ def blocks_to_csr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs:
 
 
 # -- the operator interface ---------------------------------------------------------------
+def stored_dtype(options: BemOptions) -> type:
+    """The dtype a backend stores a dense matrix in: float32 where
+    ``options.single_precision`` (applied in double by :func:`stored_apply`), else float64."""
+    return np.float32 if options.single_precision else np.float64
+
+
+def stored_apply(A: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """A f for a stored (3M, 3N) matrix and a density f (N, 3) -> (M, 3): numpy's product in
+    float64, :func:`~vesifem.bem.point_sum.mixed_matvec` (double-precision products and sums
+    of the float32 entries, so that a Krylov method sees a linear map) in float32."""
+    x = np.ascontiguousarray(f, dtype=np.float64).ravel()
+    if A.dtype == np.float64:
+        return (A @ x).reshape(-1, 3)
+    out = np.empty(A.shape[0])
+    mixed_matvec(A, x, out)
+    return out.reshape(-1, 3)
+
+
 class SingleLayerOperator(ABC):
     """The single layer at one geometry (see the module docstring).
 
@@ -201,19 +220,14 @@ class DenseBackend(SingleLayerOperator):
     def __init__(self, layer: SingleLayer, buffer: np.ndarray | None = None):
         super().__init__(layer)
         t0 = time.perf_counter()
-        dtype = np.float32 if layer.options.single_precision else np.float64
+        dtype = stored_dtype(layer.options)
         if buffer is None or buffer.shape != layer.shape or buffer.dtype != dtype:
             buffer = np.empty(layer.shape, dtype=dtype)
         self.G = layer.matrix(out=buffer)
         self.timings["assembly"] = time.perf_counter() - t0
 
     def apply(self, f: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(f, dtype=np.float64).ravel()
-        if self.G.dtype == np.float64:
-            return (self.G @ x).reshape(-1, 3)
-        out = np.empty(self.G.shape[0])
-        mixed_matvec(self.G, x, out)
-        return out.reshape(-1, 3)
+        return stored_apply(self.G, f)
 
     def dense(self) -> np.ndarray:
         return self.G
@@ -265,9 +279,11 @@ class CorrectedBackend(_PointSumBackend):
 
     Args:
         layer: the single layer.
-        store_kernel: keep the (3M, 3N) point-sum matrix (72 N² bytes) instead of evaluating
-            the N² kernels at every apply.
-        buffer: optional array to fill with that matrix (reused across steps).
+        store_kernel: keep the (3M, 3N) operator, point sum plus correction, as a matrix
+            (36 N² bytes in single precision, ``BemOptions.single_precision``, applied in
+            double; 72 N² in double) instead of evaluating the N² kernels at every apply.
+        buffer: optional array of that shape and precision to fill with the matrix (reused
+            across steps).
     """
 
     def __init__(self, layer: SingleLayer, store_kernel: bool = True,
@@ -276,8 +292,12 @@ class CorrectedBackend(_PointSumBackend):
         self.K: np.ndarray | None = None
         if store_kernel:
             t0 = time.perf_counter()
-            if buffer is None or buffer.shape != layer.shape or buffer.dtype != np.float64:
-                buffer = np.empty(layer.shape)
+            dtype = stored_dtype(layer.options)
+            if buffer is None or buffer.shape != layer.shape or buffer.dtype != dtype:
+                buffer = np.empty(layer.shape, dtype=dtype)
+            # in float32 each entry is the rounded point-sum kernel plus its per-element
+            # corrections, summed in float32 (a recursive sum of a few terms, error bound in
+            # tests/test_bem_backends.py); 2^-24 relative per rounding
             kernel_matrix(layer.green, layer.targets, self.sources, self.weights, True,
                           layer.scale, buffer)
             pair_add_dense(self.pairs.ptr, self.pairs.elem, layer.data[1], layer.data[2],
@@ -288,7 +308,7 @@ class CorrectedBackend(_PointSumBackend):
     def apply(self, f: np.ndarray) -> np.ndarray:
         f = np.ascontiguousarray(f, dtype=np.float64).reshape(-1, 3)
         if self.K is not None:
-            return (self.K @ f.ravel()).reshape(-1, 3)
+            return stored_apply(self.K, f)
         out = np.empty((self.layer.targets.shape[0], 3))
         kernel_apply(self.layer.green, self.layer.targets, self.sources, self.weights, f,
                      True, self.layer.scale, out)
@@ -370,8 +390,9 @@ def fmm_available() -> bool:
 
 
 def kernel_fits(n: int, options: BemOptions) -> bool:
-    """Whether the dense (3N)² float64 matrix of n dofs fits ``options.kernel_bytes_max``."""
-    return 72 * n * n <= options.kernel_bytes_max
+    """Whether the dense (3N)² matrix of n dofs, in the stored precision (:func:`stored_dtype`:
+    36 N² bytes in float32, 72 N² in float64), fits ``options.kernel_bytes_max``."""
+    return 9 * np.dtype(stored_dtype(options)).itemsize * n * n <= options.kernel_bytes_max
 
 
 def resolve_backend(n: int, options: BemOptions) -> str:

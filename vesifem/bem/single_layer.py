@@ -69,14 +69,17 @@ class BemOptions:
     preconditioner_ratio: float = 1.0
     #: requested relative precision of the FMM
     fmm_eps: float = 1e-7
-    #: the dense backend stores its matrix in single precision and applies it with double
-    #: precision products and sums (:func:`vesifem.bem.point_sum.mixed_matvec`): half the
-    #: memory and half the time per apply, which reads the whole matrix. The rounding, 6e-8
+    #: the dense and the corrected backend store their matrices in single precision and
+    #: apply them with double precision products and sums
+    #: (:func:`vesifem.bem.point_sum.mixed_matvec`): half the memory and half the time per
+    #: apply, which reads the whole matrix. The rounding, 6e-8
     #: relative per entry, is 1e-2-3e-4 of the quadrature error (4e-6-2e-4 against a refined
     #: reference: ``benchmarks/output/bench_quadrature.csv``)
     single_precision: bool = True
-    #: largest dense point-sum kernel matrix the corrected backend stores (bytes)
-    kernel_bytes_max: int = 3 * 2**30
+    #: largest dense matrix the corrected backend stores (bytes; in the precision of
+    #: ``single_precision``): 4 GiB holds it up to 10922 nodes in float32 (10242 included:
+    #: 3.8 GB), 7723 in float64; beyond, the kernels are evaluated at every apply
+    kernel_bytes_max: int = 4 * 2**30
     #: auto: dense quadrature up to this many dofs, FMM from ``auto_fmm_min`` on
     auto_dense_max: int = 3000
     auto_fmm_min: int = 20000

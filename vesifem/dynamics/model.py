@@ -466,6 +466,7 @@ class VesicleModel:
             r = replace(r, iterations=r.iterations + spent.iterations)
         if not r.converged(self.gmres_rtol) and not fresh:
             pre.discard_current()
+            del P  # (released before the fresh factorisation is made, not beside it)
             return self._solve_saddle(system, rhs, dt, points, spent=r)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the semi-implicit solve did not converge: relative residual "

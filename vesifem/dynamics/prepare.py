@@ -45,7 +45,10 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     """Peak bytes of a run's linear algebra.
 
     A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes in double
-    precision, counted so also for the dense backend's single-precision one); the FMM and
+    precision, counted so also for the single-precision one of the dense and corrected
+    backends: an upper bound; at 10242 nodes the corrected backend's 20-step benchmark
+    peaks at 6.98 GiB, ``benchmarks/output/bench_backends_steps_1220_l5.csv``, where this
+    estimate gives 10.4 GiB); the FMM and
     matrix-free backends keep only the sparse near-field correction (about 160 pairs of
     (3 × 3 × 3) blocks per node: 35 kB per node). With the dense LU preconditioner
     (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, Gᵀ and

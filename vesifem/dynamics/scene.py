@@ -68,8 +68,9 @@ Example (demos/scenes/wall_shear.toml)::
     correction_ratio = 4.0   # point-sum backends: exact integrals within this many
                              # element diameters of each node
     fmm_eps = 1e-7           # requested precision of the FMM
-    single_precision = true  # the dense backend stores its matrix in float32, applies it
-                             # in double (half the memory and time per apply)
+    single_precision = true  # the dense and corrected backends store their matrices in
+                             # float32, apply them in double (half the memory and time per
+                             # apply)
 
 Units are those of :mod:`vesifem.conventions` (R0 = 1; η = ``viscosity`` and κ = ``kappa``,
 default 1): ``ca`` is the capillary number Ca = ηγ̇R0³/κ, from which the shear rate

@@ -345,6 +345,10 @@ class LaggedFactorisation:
         entry = self._find(dt, system.n)
         fresh = entry is None
         if entry is None:
+            # the factorisations it replaces are released first (the current one too), so
+            # that two of them are never held at once: at 10242 nodes each MUMPS
+            # factorisation holds ≈ 1.5 GB
+            self._current = None
             self._entries = [e for e in self._entries
                              if not (e.n == system.n and max(dt / e.dt, e.dt / dt)
                                      <= self.dt_ratio * (1 + 1e-12))]
