@@ -83,6 +83,20 @@ def test_fmm_backend_equals_the_corrected_one(kind):
     assert np.abs(a - b).max() < 1e-8 * np.abs(a).max()
 
 
+@needs_fmm
+def test_the_default_fmm_precision_is_far_below_the_point_sums_own_error():
+    """The FMM at the default ``fmm_eps`` changes the corrected point sum by less than 1 % of
+    the point sum's own error against the dense quadrature (the independent reference:
+    the full element integrals), on the 2562-node spheroid at h/b = 1.1 above the wall."""
+    m, P, f = _case(4, "wall")
+    surf = BemSurface.from_mesh(m)
+    dense = make_single_layer(surf, P, True, 1.0, BemOptions(backend="dense")).apply(f)
+    corr = make_single_layer(surf, P, True, 1.0, BemOptions(backend="corrected",
+                                                            single_precision=False)).apply(f)
+    fmm = make_single_layer(surf, P, True, 1.0, BemOptions(backend="fmm")).apply(f)
+    assert np.abs(fmm - corr).max() < 0.01 * np.abs(corr - dense).max()
+
+
 def test_matrix_free_corrected_equals_its_stored_matrix():
     m, P, f = _case(2, "wall")
     surf = BemSurface.from_mesh(m)

@@ -67,8 +67,12 @@ class BemOptions:
     correction_ratio: float = 4.0
     #: the sparse local part used by preconditioners: elements within this many diameters
     preconditioner_ratio: float = 1.0
-    #: requested relative precision of the FMM
-    fmm_eps: float = 1e-7
+    #: requested relative precision of the FMM. 1e-5 (measured, 2026-12-20, 10242 nodes at
+    #: the wall): the point sum to 7e-6 relative where the point sum itself is 8.5e-4 from the
+    #: full quadrature, one semi-implicit step's velocity within 3.8e-6 of the one at 1e-7,
+    #: the same 30 GMRES iterations, 1.9x faster (``tests/test_bem_backends.py`` asserts
+    #: the FMM error below 1 % of the point sum's)
+    fmm_eps: float = 1e-5
     #: the dense and the corrected backend store their matrices in single precision and
     #: apply them with double precision products and sums
     #: (:func:`vesifem.bem.point_sum.mixed_matvec`): half the memory and half the time per

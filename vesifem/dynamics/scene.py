@@ -67,7 +67,8 @@ Example (demos/scenes/wall_shear.toml)::
                              # corrected point sum up to 20000, fmm beyond)
     correction_ratio = 4.0   # point-sum backends: exact integrals within this many
                              # element diameters of each node
-    fmm_eps = 1e-7           # requested precision of the FMM
+    fmm_eps = 1e-5           # requested precision of the FMM (below 1 % of the point
+                             # sum's own error: vesifem.bem.BemOptions)
     single_precision = true  # the dense and corrected backends store their matrices in
                              # float32, apply them in double (half the memory and time per
                              # apply)
@@ -192,7 +193,7 @@ class StopSpec:
 class BemSpec:
     backend: str = "auto"
     correction_ratio: float = 4.0
-    fmm_eps: float = 1e-7
+    fmm_eps: float = 1e-5
     single_precision: bool = True
 
 
