@@ -76,9 +76,10 @@ class BemOptions:
     #: the dense and the corrected backend store their matrices in single precision and
     #: apply them with double precision products and sums
     #: (:func:`vesifem.bem.point_sum.mixed_matvec`): half the memory and half the time per
-    #: apply, which reads the whole matrix. The rounding, 6e-8
-    #: relative per entry, is 1e-2-3e-4 of the quadrature error (4e-6-2e-4 against a refined
-    #: reference: ``benchmarks/output/bench_quadrature.csv``)
+    #: apply, which reads the whole matrix. The rounding, 6e-8 relative per entry of the
+    #: dense matrix (a float32 sum of a few terms per corrected entry), is 1e-2-3e-4 of the
+    #: quadrature error (4e-6-2e-4 against a refined reference:
+    #: ``benchmarks/output/bench_quadrature.csv``)
     single_precision: bool = True
     #: largest dense matrix the corrected backend stores (bytes; in the precision of
     #: ``single_precision``): 4 GiB holds it up to 10922 nodes in float32 (10242 included:
