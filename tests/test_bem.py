@@ -220,6 +220,30 @@ def test_the_element_sets_the_adaptive_radius_unless_the_options_do():
     assert np.abs(u1 - u15).max() < 0.1 * 6.2e-3 * np.linalg.norm(Om)
 
 
+def test_the_element_sets_the_far_radius_unless_the_options_do():
+    """Flat P1 triangles take the far rule beyond 3 diameters, curved P2 and Loop elements
+    beyond 4 (BemSurface.far_ratio); BemOptions.far_ratio overrides both, and the P1
+    operator at 3 stays within a tenth of the discretisation error of the one at 4 (the P1
+    rotation error on the 642-node sphere, 6.2e-3, as in the test above), at about half the
+    intermediate rule's kernel evaluations."""
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    p1, p2 = unit_sphere(3, 1), unit_sphere(2, 2)
+    loop = make_operator("loop", subdivision_sphere(2)).bem_surface()
+    assert single_layer(p1).far_ratio == 3.0
+    assert single_layer(p2).far_ratio == 4.0
+    assert loop.far_ratio == 4.0
+    S4 = single_layer(p1, options=BemOptions(far_ratio=4.0))
+    assert S4.far_ratio == 4.0
+    Om = np.array([0.2, 1.0, -0.4])
+    f = 3 * np.cross(Om, np.asarray(p1.points))  # the rigid rotation's density
+    S3 = single_layer(p1)
+    u3, u4 = S3.apply(f), S4.apply(f)
+    assert np.abs(u3 - u4).max() < 0.1 * 6.2e-3 * np.linalg.norm(Om)
+    assert S3.kernel_evaluations[1] < 0.7 * S4.kernel_evaluations[1]  # the 7-point rule
+
+
 def test_loop_surface_single_layer():
     """The Loop limit surface goes through the same quadrature loop (Loop evaluator)."""
     from vesifem.loop import subdivision_sphere

@@ -104,3 +104,30 @@ def test_invariances(rng):
     for f in ("area", "volume", "beta", "theta", "taylor_dxy", "height"):
         assert getattr(ren, f) == pytest.approx(getattr(base, f), rel=1e-11, abs=1e-12)
     assert np.allclose(ren.centroid, base.centroid, atol=1e-12)
+
+
+def test_flat_area_volume_in_closed_form_equal_the_quadrature(rng):
+    """On flat triangles the area ½Σ|n| and volume Σ c·n/6 (no quadrature) equal the degree-3
+    rule of surface_moments to rounding, and the gradients' scatter by bincount equals
+    np.add.at."""
+    from vesifem.geometry.measures import (
+        area_volume,
+        area_volume_with_gradients,
+        scatter_add,
+        surface_moments,
+    )
+
+    m = icosphere(2)
+    P = np.asarray(m.points) * [1.3, 1.0, 0.7] + 0.02 * rng.standard_normal((m.n_points, 3))
+    a, v, _, _, _ = surface_moments(P, m.triangles)
+    assert area_volume(P, m.triangles) == pytest.approx((a, v), rel=1e-14)
+    A, V, _, _ = area_volume_with_gradients(P, m.triangles)
+    assert (A, V) == pytest.approx((a, v), rel=1e-14)
+    idx = rng.integers(0, 50, size=400)
+    vals = rng.standard_normal((400, 3))
+    ref = np.zeros((50, 3))
+    np.add.at(ref, idx, vals)
+    assert np.allclose(scatter_add(idx, vals, 50), ref, rtol=1e-14, atol=1e-14)
+    ref1 = np.zeros(50)
+    np.add.at(ref1, idx, vals[:, 0])
+    assert np.allclose(scatter_add(idx, vals[:, 0], 50), ref1, rtol=1e-14, atol=1e-14)

@@ -166,6 +166,7 @@ def test_the_dense_lu_stays_within_its_memory_estimate():
 
     system = oblate_saddle_system()
     n, nt = system.n, system.D.shape[0]
+    system.DT  # the system's own cached Dᵀ, formed before: not the LU's
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]
@@ -370,5 +371,7 @@ def test_progress_and_provenance_for_a_log_file(tmp_path):
     assert all(ln.startswith("rel: step ") for ln in lines), lines
     prov = summary(tmp_path / "o")["provenance"]
     assert str(s) in prov["command"]
-    assert prov["threads"]["numba"] >= 1 and prov["bem_options"]["far_ratio"] > 0
+    assert prov["threads"]["numba"] >= 1 and prov["bem_options"]["n_duffy"] > 0
+    # (None: the element's own radius, BemSurface.near_ratio / far_ratio)
+    assert prov["bem_options"]["far_ratio"] is None and prov["bem_options"]["near_ratio"] is None
     assert prov["git_commit"] is None or len(prov["git_commit"].split("+")[0]) == 40

@@ -22,7 +22,13 @@ diameter:
   :func:`vesifem.bem.green.green_block` (SIMD) at all sources, leaves out the sources'
   shares of the target's near elements, and gathers each dof's columns from its sources
   (one write per column). The other rules go element by element, over the elements within
-  ``far_ratio`` diameters (listed per target first).
+  ``far_ratio`` diameters (listed per target first), but do not evaluate the kernel
+  themselves: each puts its points (position, weight w J, basis values, the element's slot)
+  into a batch of :data:`BATCH` points, which the same block kernel evaluates when it is full,
+  and each point's w J N_a G(x, p) is added to its element's block; the blocks then go to
+  the matrix rows (or the velocity) once per element (README, "The other rules batched":
+  with the scalar kernel per point the intermediate rule cost ≈ 140 ns a point, batched
+  ≈ 45–60).
 
 The same loop assembles the dense matrix (``density`` None) or applies the operator to a density
 without storing it.
@@ -42,43 +48,108 @@ import numba as nb
 import numpy as np
 
 from vesifem.bem.elements import element_eval
-from vesifem.bem.green import green_block, green_eval, oseen_distance
+from vesifem.bem.green import green_block, oseen_distance
 
 #: sources per block of far-field kernel evaluations (the applied operator keeps one block,
 #: 9 x 384 doubles of scratch per thread: 28 kB, in the L1/L2 caches; the matrix keeps all)
 FAR_CHUNK = 384
 
 
+#: points per batch of the other rules (intermediate, adaptive, singular): each rule puts its
+#: points (position, weight, basis values) into a per-target batch, evaluated by the block
+#: kernel when full and at the end; the batch (4 + nmax + 2 values a point, 9 kernel values)
+#: stays in the L1/L2 caches
+BATCH = 256
+
+
 @nb.njit(cache=True, inline="always")
-def _add(G, w, N, n, loc):
-    """loc[a] += w N_a G: the element's local (nmax, 3, 3) block."""
+def _new_batch(nmax):
+    """An empty batch: points (4, BATCH) (rows x, y, z and the weight, the layout of
+    ``green_block``), basis values (BATCH, nmax), slot and basis count per point, the count
+    of points (1,), kernel values (9, BATCH)."""
+    return (np.empty((4, BATCH)), np.empty((BATCH, nmax)), np.empty(BATCH, dtype=np.int64),
+            np.empty(BATCH, dtype=np.int64), np.zeros(1, dtype=np.int64),
+            np.empty((9, BATCH)))
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _evaluate_batch(green, x, batch, acc):
+    """acc[slot, a] += w N_a G(x, p) for every point of the batch (acc (slots, nmax, 3, 3)),
+    by the block kernel; empties the batch."""
+    pts, basis, slot, nb_, count, g = batch
+    k = count[0]
+    green_block(green, x, pts, 0, k, g, 0)
+    for j in range(k):
+        s = slot[j]
+        for a in range(nb_[j]):
+            c = basis[j, a]
+            acc[s, a, 0, 0] += c * g[0, j]
+            acc[s, a, 0, 1] += c * g[1, j]
+            acc[s, a, 0, 2] += c * g[2, j]
+            acc[s, a, 1, 0] += c * g[3, j]
+            acc[s, a, 1, 1] += c * g[4, j]
+            acc[s, a, 1, 2] += c * g[5, j]
+            acc[s, a, 2, 0] += c * g[6, j]
+            acc[s, a, 2, 1] += c * g[7, j]
+            acc[s, a, 2, 2] += c * g[8, j]
+    count[0] = 0
+
+
+@nb.njit(cache=True, inline="always")
+def _push(green, x, batch, acc, s, y, w, N, n):
+    """Add the point y (3,) with weight w and basis values N[:n] to the batch, for slot s of
+    ``acc``; evaluate the batch when it is full."""
+    pts, basis, slot, nb_, count, _ = batch
+    k = count[0]
+    pts[0, k], pts[1, k], pts[2, k], pts[3, k] = y[0], y[1], y[2], w
     for a in range(n):
-        c = w * N[a]
-        for k in range(3):
-            for m in range(3):
-                loc[a, k, m] += c * G[k, m]
+        basis[k, a] = N[a]
+    slot[k] = s
+    nb_[k] = n
+    count[0] = k + 1
+    if k + 1 == BATCH:
+        _evaluate_batch(green, x, batch, acc)
+
+
+@nb.njit(cache=True, inline="always")
+def _push_rule(green, x, batch, acc, s, rule, e, n, counts_i, which):
+    """Add the points of a tabulated rule (pos (E, q, 3), wJ (E, q), N (E, q, nmax)) on
+    element e to the batch, for slot s of ``acc`` (the rule's count: counts_i[which])."""
+    pos, wj, N = rule
+    pts, basis, slot, nb_, count, _ = batch
+    nq = wj.shape[1]
+    counts_i[which] += nq
+    for q in range(nq):
+        k = count[0]
+        pts[0, k] = pos[e, q, 0]
+        pts[1, k] = pos[e, q, 1]
+        pts[2, k] = pos[e, q, 2]
+        pts[3, k] = wj[e, q]
+        for a in range(n):
+            basis[k, a] = N[e, q, a]
+        slot[k] = s
+        nb_[k] = n
+        count[0] = k + 1
+        if k + 1 == BATCH:
+            _evaluate_batch(green, x, batch, acc)
 
 
 @nb.njit(cache=True, inline="always")
 def _flush(loc, dofs_e, n, matrix_mode, density, scale, rows, u):
-    """Add ``scale`` times an element's block to the target's rows (3, 3N) of the matrix, or
-    apply it to the density and add to the target's velocity u (3,); reset the block."""
+    """Add ``scale`` times an element's block loc (nmax, 3, 3) to the target's rows (3, 3N) of
+    the matrix, or apply it to the density and add to the target's velocity u (3,)."""
     if matrix_mode:
         for a in range(n):
             col = 3 * dofs_e[a]
             for k in range(3):
                 for m in range(3):
                     rows[k, col + m] += scale * loc[a, k, m]
-                    loc[a, k, m] = 0.0
     else:
         for a in range(n):
             p = dofs_e[a]
             f0, f1, f2 = density[p, 0], density[p, 1], density[p, 2]
             for k in range(3):
                 u[k] += scale * (loc[a, k, 0] * f0 + loc[a, k, 1] * f1 + loc[a, k, 2] * f2)
-                loc[a, k, 0] = 0.0
-                loc[a, k, 1] = 0.0
-                loc[a, k, 2] = 0.0
 
 
 @nb.njit(cache=True, parallel=True)
@@ -103,25 +174,18 @@ def tabulate(element, data, pts, wts):
 
 @nb.njit(cache=True, inline="always")
 def _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule, leaf_pts,
-                   leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b, stack, depth,
-                   counts_i):
-    """Add ∫_e G(x, y) N_a(y) dS(y) to ``loc`` (nmax, 3, 3) for a target x that is not on
-    element e, by the far, intermediate or adaptive rule (module docstring)."""
-    far_pos, far_wj, far_N = far_rule
-    mid_pos, mid_wj, mid_N = mid_rule
+                   leaf_w, far_ratio, near_ratio, max_depth, batch, acc, slot, y, b, stack,
+                   depth, counts_i):
+    """Put the points of ∫_e G(x, y) N_a(y) dS(y) for a target x that is not on element e,
+    by the far, intermediate or adaptive rule (module docstring), into the batch for
+    ``acc[slot]`` (nmax, 3, 3)."""
     nl = leaf_pts.shape[0]
     n = data[2][e]
     r = oseen_distance(x, centre[e]) / diam[e]
     if r >= far_ratio:
-        counts_i[0] += far_wj.shape[1]
-        for q in range(far_wj.shape[1]):
-            green_eval(green, x, far_pos[e, q], G)
-            _add(G, far_wj[e, q], far_N[e, q], n, loc)
+        _push_rule(green, x, batch, acc, slot, far_rule, e, n, counts_i, 0)
     elif r >= near_ratio:
-        counts_i[1] += mid_wj.shape[1]
-        for q in range(mid_wj.shape[1]):
-            green_eval(green, x, mid_pos[e, q], G)
-            _add(G, mid_wj[e, q], mid_N[e, q], n, loc)
+        _push_rule(green, x, batch, acc, slot, mid_rule, e, n, counts_i, 1)
     else:
         stack[0, 0, 0], stack[0, 0, 1] = 0.0, 0.0
         stack[0, 1, 0], stack[0, 1, 1] = 1.0, 0.0
@@ -156,14 +220,15 @@ def _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
                     u = a0 + s_ * (b0 - a0) + t_ * (c0 - a0)
                     v = a1 + s_ * (b1 - a1) + t_ * (c1 - a1)
                     J = element_eval(element, e, u, v, data, y, b)
-                    green_eval(green, x, y, G)
-                    _add(G, leaf_w[q] * area2 * J, b, n, loc)
+                    _push(green, x, batch, acc, slot, y, leaf_w[q] * area2 * J, b, n)
 
 
 @nb.njit(cache=True, inline="always")
-def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, loc, G, y, b, counts_i):
-    """Add ∫_e G(x, y) N_a(y) dS(y) to ``loc`` for a target x on element e at reference point
-    (ut, vt): Duffy transformation of the one to three sub-triangles with x as a vertex."""
+def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, batch, acc, slot, y, b,
+                    counts_i):
+    """Put the points of ∫_e G(x, y) N_a(y) dS(y) for a target x on element e at reference
+    point (ut, vt) into the batch for ``acc[slot]``: Duffy transformation of the one to three
+    sub-triangles with x as a vertex."""
     n = data[2][e]
     ng = gl_x.shape[0]
     for k in range(3):
@@ -185,8 +250,7 @@ def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, loc, G, y, b
                 u = ut + sa * ((p0 - ut) + tb * (q0 - p0))
                 v = vt + sa * ((p1 - vt) + tb * (q1 - p1))
                 J = element_eval(element, e, u, v, data, y, b)
-                green_eval(green, x, y, G)
-                _add(G, gl_w[ia] * gl_w[ib] * sa * det * J, b, n, loc)
+                _push(green, x, batch, acc, slot, y, gl_w[ia] * gl_w[ib] * sa * det * J, b, n)
 
 
 def far_sources(far_rule, dofs: np.ndarray, ndofs: np.ndarray, elem_src: np.ndarray,
@@ -382,10 +446,8 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
     ncol = out.shape[1] if matrix_mode else 0
     for i in nb.prange(M):
         x = targets[i]
-        G = np.empty((3, 3))
         y = np.empty(3)
         b = np.zeros(nmax)
-        loc = np.zeros((nmax, 3, 3))
         # kernel values: at every source (matrix mode), or per chunk of sources
         g = np.empty((9, S if matrix_mode else FAR_CHUNK))
         # the target's three matrix rows, accumulated in a buffer that stays in cache, then
@@ -416,17 +478,28 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
             counts[i, 0] += _far_rows(green, x, far, near, near_src, scale, g, rows)
         else:
             counts[i, 0] += _far_velocity(green, x, far, near, near_src, fm, fx, scale, g, u)
+        # the other rules' points, batched: slot r < n_regular is element regular[r], slot
+        # n_regular + k the k-th element the target lies on
+        n_sing = sing_ptr[i + 1] - sing_ptr[i]
+        acc = np.zeros((n_regular + n_sing, nmax, 3, 3))
+        batch = _new_batch(nmax)
+        for r in range(n_regular):
+            _regular_block(green, element, data, x, regular[r], centre, diam, far_rule,
+                           mid_rule, leaf_pts, leaf_w, far_ratio, near_ratio, max_depth,
+                           batch, acc, r, y, b, stack, depth, counts[i])
+        for k in range(n_sing):
+            s = sing_ptr[i] + k
+            _singular_block(green, element, data, x, sing_elem[s], sing_uv[s, 0],
+                            sing_uv[s, 1], gl_x, gl_w, batch, acc, n_regular + k, y, b,
+                            counts[i])
+        _evaluate_batch(green, x, batch, acc)
         for r in range(n_regular):
             e = regular[r]
-            _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
-                           leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y, b,
-                           stack, depth, counts[i])
-            _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
-        for s in range(sing_ptr[i], sing_ptr[i + 1]):
-            e = sing_elem[s]
-            _singular_block(green, element, data, x, e, sing_uv[s, 0], sing_uv[s, 1], gl_x,
-                            gl_w, loc, G, y, b, counts[i])
-            _flush(loc, dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
+            _flush(acc[r], dofs[e], ndofs[e], matrix_mode, density, scale, rows, u)
+        for k in range(n_sing):
+            e = sing_elem[sing_ptr[i] + k]
+            _flush(acc[n_regular + k], dofs[e], ndofs[e], matrix_mode, density, scale, rows,
+                   u)
         if matrix_mode:
             for k in range(3):
                 out[3 * i + k, :] = rows[k]
@@ -451,13 +524,14 @@ def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_
     M = targets.shape[0]
     for i in nb.prange(M):
         x = targets[i]
-        G = np.empty((3, 3))
         y = np.empty(3)
         b = np.zeros(nmax)
         stack = np.empty((4 * max_depth + 8, 3, 2))
         depth = np.empty(4 * max_depth + 8, dtype=np.int64)
-        loc = np.zeros((nmax, 3, 3))
-        for p in range(pair_ptr[i], pair_ptr[i + 1]):
+        p0 = pair_ptr[i]
+        acc = np.zeros((pair_ptr[i + 1] - p0, nmax, 3, 3))  # slot p - p0: pair p
+        batch = _new_batch(nmax)
+        for p in range(p0, pair_ptr[i + 1]):
             e = pair_elem[p]
             singular = -1
             for s in range(sing_ptr[i], sing_ptr[i + 1]):
@@ -465,13 +539,15 @@ def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_
                     singular = s
             if singular >= 0:
                 _singular_block(green, element, data, x, e, sing_uv[singular, 0],
-                                sing_uv[singular, 1], gl_x, gl_w, loc, G, y, b, counts[i])
+                                sing_uv[singular, 1], gl_x, gl_w, batch, acc, p - p0, y, b,
+                                counts[i])
             else:
                 _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
-                               leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, loc, G, y,
-                               b, stack, depth, counts[i])
+                               leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, batch, acc,
+                               p - p0, y, b, stack, depth, counts[i])
+        _evaluate_batch(green, x, batch, acc)
+        for p in range(p0, pair_ptr[i + 1]):
             for a in range(nmax):
                 for k in range(3):
                     for m in range(3):
-                        out[p, a, k, m] = scale * loc[a, k, m]
-                        loc[a, k, m] = 0.0
+                        out[p, a, k, m] = scale * acc[p - p0, a, k, m]

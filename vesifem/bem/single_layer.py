@@ -49,11 +49,13 @@ class BemOptions:
     elements). Pairs beyond ``far_ratio`` diameters use a 3-point rule of degree
     ``far_degree`` (2: on flat P1 triangles the edge midpoints, shared by neighbours,
     :attr:`BemSurface.far_shared`; elsewhere basix's interior points), the rest the 7-point
-    rule. tests/test_bem.py checks the resulting accuracy against refined reference integrals
-    for targets at 1e-3 to 10 element sizes.
+    rule; None (the default) takes the element's own (:attr:`BemSurface.far_ratio`: 3.0 for
+    flat P1 triangles, 4.0 for curved P2 and Loop elements). tests/test_bem.py checks the
+    resulting accuracy against refined reference integrals for targets at 1e-3 to 10 element
+    sizes.
     """
 
-    far_ratio: float = 4.0
+    far_ratio: float | None = None
     near_ratio: float | None = None
     far_degree: int = 2
     mid_degree: int = 5
@@ -104,6 +106,14 @@ class BemSurface:
     1e-3 discretisation error of the collocated P1 layer; on P2 (``bench_quadrature_p2.csv``)
     1.0 doubles the 1e-5 error of the sphere solutions at 2562 nodes and lowers their fitted
     order from 3.7 to 3.2, hence 1.5 there.
+
+    ``far_ratio`` is the element's default far-rule radius in diameters: 3.0 for flat P1
+    triangles, 4.0 for curved elements. Measured (the same table, "near 1.0, far 3" against
+    "near 1.0, far 4"): on P1 the error against the refined reference grows from 8.6e-6 to
+    1.3e-5 (oblate, 642 nodes) and from 4.5e-6 to 6.6e-6 (2562), and stays 1.8e-4 and 1.0e-4
+    (prolate), still far below the discretisation error, for about half the intermediate
+    rule's kernel evaluations; curved elements keep 4.0, where 3.0 and near 1.0 together cost
+    P2 its order (``tests/test_bem.py``).
     """
 
     kind: str
@@ -116,6 +126,7 @@ class BemSurface:
     _targets_fn: Callable[[np.ndarray], np.ndarray] = field(repr=False)
     element: int = LAGRANGE
     near_ratio: float = 1.5
+    far_ratio: float = 4.0
     #: the far rule of degree 2 as points shared between elements, where the element type
     #: has one: (reference points (nq, 2), weights (nq,), (E, nq) shared point index of each
     #: element's points, number of shared points); None: the elements' own basix rule
@@ -149,7 +160,8 @@ class BemSurface:
                           int(topo.edges.shape[0]))
         return cls("lagrange", mesh.n_points, ptr, el, uv, tri[:, :3],
                    lambda X: lagrange_data(X, tri), lambda X: np.asarray(X, dtype=np.float64),
-                   LAGRANGE, 1.0 if order == 1 else 1.5, far_shared)
+                   LAGRANGE, 1.0 if order == 1 else 1.5, 3.0 if order == 1 else 4.0,
+                   far_shared)
 
     @classmethod
     def from_loop(cls, elements, limit_matrix) -> BemSurface:
@@ -193,6 +205,9 @@ class SingleLayer:
         #: the adaptive-quadrature radius in element diameters (options, else the element's)
         self.near_ratio = float(surface.near_ratio if options.near_ratio is None
                                 else options.near_ratio)
+        #: the far-rule radius in element diameters (options, else the element's)
+        self.far_ratio = float(surface.far_ratio if options.far_ratio is None
+                               else options.far_ratio)
         self.green = greens.BLAKE if wall else greens.OSEEN
         self.data = surface._data_fn(points)
         self.targets = np.ascontiguousarray(surface._targets_fn(points))
@@ -256,7 +271,7 @@ class SingleLayer:
                            np.ascontiguousarray(pair_elem, dtype=np.int64), s.sing_ptr,
                            s.sing_elem, s.sing_uv, self.centre, self.diam, self.far_rule,
                            self.mid_rule, self.leaf_pts, self.leaf_w, self.gl_x, self.gl_w,
-                           o.far_ratio, self.near_ratio, o.max_depth, self.scale, out, counts)
+                           self.far_ratio, self.near_ratio, o.max_depth, self.scale, out, counts)
         self.kernel_evaluations = counts.sum(axis=0)
         return out
 
@@ -278,7 +293,7 @@ class SingleLayer:
                             ptr, se, suv, self.centre, self.diam,
                             self.far_rule, self.far_sources, self.elem_src, self.mid_rule,
                             self.leaf_pts, self.leaf_w,
-                            self.gl_x, self.gl_w, o.far_ratio, self.near_ratio, o.max_depth,
+                            self.gl_x, self.gl_w, self.far_ratio, self.near_ratio, o.max_depth,
                             matrix_mode, density, 1.0 / (8.0 * np.pi * self.viscosity), out,
                             counts)
         self.kernel_evaluations = counts.sum(axis=0)

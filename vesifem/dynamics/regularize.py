@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vesifem.geometry.measures import area_volume_with_gradients
+from vesifem.geometry.measures import area_volume_with_gradients, scatter_add
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
 
@@ -54,9 +54,7 @@ def vertex_normals(P: np.ndarray, triangles: np.ndarray, n_points: int) -> np.nd
     tri = np.asarray(triangles)
     p = P[tri[:, :3]]
     fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    vn = np.zeros((n_points, 3))
-    for k in range(tri.shape[1]):
-        np.add.at(vn, tri[:, k], fn)
+    vn = scatter_add(tri.T.ravel(), np.tile(fn, (tri.shape[1], 1)), n_points)
     nrm = np.linalg.norm(vn, axis=1)
     ok = nrm > 0
     vn[ok] /= nrm[ok, None]
@@ -127,15 +125,14 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     el2 = (d**2).sum(axis=1)
     w = edge_weights(np.sqrt(el2), equilateral_length(X, corners) if length_equalisation
                      else 1.0, length_equalisation, length_repulsion)
-    a = np.zeros((n, 3))  # Σ_j (X_j - X_i): the umbrella, for the curvature
-    u = np.zeros((n, 3))  # Σ_j w_ij (X_j - X_i): the move
-    cnt = np.zeros(n)
-    len2 = np.zeros(n)
-    for k, sign in ((0, 1.0), (1, -1.0)):
-        np.add.at(a, e[:, k], sign * d)
-        np.add.at(u, e[:, k], (sign * w)[:, None] * d)
-        np.add.at(cnt, e[:, k], 1.0)
-        np.add.at(len2, e[:, k], el2)
+    # per node over its edges: Σ_j (X_j - X_i) (the umbrella, for the curvature),
+    # Σ_j w_ij (X_j - X_i) (the move), the edge count and Σ ℓ²
+    ends = e.T.ravel()  # each edge at both of its ends, with d signed toward the other
+    sd = np.concatenate([d, -d])
+    a = scatter_add(ends, sd, n)
+    u = scatter_add(ends, np.concatenate([w, w])[:, None] * sd, n)
+    cnt = np.bincount(ends, minlength=n).astype(np.float64)
+    len2 = scatter_add(ends, np.concatenate([el2, el2]), n)
     verts = cnt > 0
     a[verts] /= cnt[verts, None]
     u[verts] /= cnt[verts, None]

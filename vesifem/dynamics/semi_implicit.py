@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg as dense_la
@@ -83,9 +84,14 @@ class SaddleSystem:
             return self.mass.solve(self.H @ v)
         return self.mass.solve(self.K @ self.mass.solve(self.K @ v))
 
+    @cached_property
+    def DT(self) -> sp.csr_matrix:
+        """(3N, n_c) Dᵀ, formed once (a sparse transpose per matvec cost 1 % of the demo)."""
+        return self.D.T.tocsr()
+
     def tension_force(self, gamma: np.ndarray) -> np.ndarray:
         """f^γ = -M⁻¹Dᵀγ (N, 3)."""
-        return -self.mass.solve((self.D.T @ gamma).reshape(self.n, 3))
+        return -self.mass.solve((self.DT @ gamma).reshape(self.n, 3))
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(v (N, 3), multipliers (n_c,)) from a solution vector (3N + n_c,)."""
@@ -121,7 +127,7 @@ class SaddleSystem:
         # column-major, as LAPACK factorises it in place: the transposed blocks are row-major
         A: np.ndarray = np.zeros((self.size, self.size), dtype=dtype, order="F")
         Gt = np.ascontiguousarray(G.T, dtype=np.float64)  # (G may be stored in float32)
-        DT = self.D.T.tocsr()
+        DT = self.DT
         MinvDT = np.empty((n3, nt))
         for k in range(3):
             MinvDT[k::3] = self.mass.solve(DT[k::3].toarray())
@@ -153,7 +159,7 @@ class SaddleSystem:
         M3 = sp.kron(self.mass.M, I3, format="csr")
         K3 = sp.kron(self.K, I3, format="csr")
         Gn = self.G.near_matrix()
-        DT = self.D.T.tocsr()
+        DT = self.DT
         nc = self.D.shape[0]
         Z = None
         if self.H is not None:  # no auxiliary w: M s - dt κ H v - Dᵀγ = 0

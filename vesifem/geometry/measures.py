@@ -98,9 +98,30 @@ def surface_moments(points: np.ndarray, triangles: np.ndarray):
     return area, volume, m1, m2, origin
 
 
+def _flat_normals(P: np.ndarray, flat: np.ndarray):
+    """Corners p0, p1, p2 (T, 3) of the flat triangles, about the points' mean, and
+    n = (p1 - p0) × (p2 - p0) (T, 3): twice the area vector."""
+    Q = P - P.mean(axis=0)
+    p0, p1, p2 = Q[flat[:, 0]], Q[flat[:, 1]], Q[flat[:, 2]]
+    return p0, p1, p2, np.cross(p1 - p0, p2 - p0)
+
+
+def _flat_area_volume(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+                      n: np.ndarray) -> tuple[float, float]:
+    """Area ½Σ|n| and volume Σ c·n/6 of flat triangles, c = (p0 + p1 + p2)/3 (x·n̂ is
+    constant on a flat triangle, so (1/3)∫x·n dS = c·n/6: what the degree-3 rule of
+    :func:`surface_moments` gives, without the quadrature); per-triangle terms summed
+    pairwise (numpy's sum), as that rule's."""
+    return (0.5 * float(np.sqrt(np.einsum("tk,tk->t", n, n)).sum()),
+            float(np.einsum("tk,tk->t", p0 + p1 + p2, n).sum()) / 18.0)
+
+
 def area_volume(points: np.ndarray, triangles: np.ndarray) -> tuple[float, float]:
     """Surface area and enclosed volume (flat or 6-node triangles)."""
-    a, v, _, _, _ = surface_moments(points, triangles)
+    tri = np.asarray(triangles, dtype=np.int64)
+    if tri.shape[1] == 3:
+        return _flat_area_volume(*_flat_normals(np.asarray(points, dtype=np.float64), tri))
+    a, v, _, _, _ = surface_moments(points, tri)
     return a, v
 
 
@@ -114,25 +135,53 @@ def flat_triangles(triangles: np.ndarray) -> np.ndarray:
                            tri[:, [3, 4, 5]]])
 
 
+def scatter_add(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """out[index[k]] += values[k]: (n,) for values (K,), (n, m) for values (K, m), by
+    ``np.bincount`` per column (several times faster than ``np.add.at``, which cost 15 % of
+    the demo run in the area and volume gradients)."""
+    index = np.asarray(index, dtype=np.int64).ravel()
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim == 1:
+        return np.bincount(index, weights=values, minlength=n)
+    return np.stack([np.bincount(index, weights=values[:, c], minlength=n)
+                     for c in range(values.shape[1])], axis=1)
+
+
+def _scatter(flat: np.ndarray, parts, n_points: int) -> np.ndarray:
+    """(n_points, 3) Σ over triangles and corners k of parts[k] (T, 3) at node flat[:, k]."""
+    return scatter_add(flat.T.ravel(), np.concatenate(parts), n_points)
+
+
+def _flat_gradients(p0, p1, p2, n, flat: np.ndarray, n_points: int):
+    """∂A/∂P and ∂V/∂P (n_points, 3) from the corners and n of :func:`_flat_normals`."""
+    nh = n / np.linalg.norm(n, axis=1)[:, None]
+    corners = ((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))
+    gA = _scatter(flat, [0.5 * np.cross(b - c, nh) for _, b, c in corners], n_points)
+    gV = _scatter(flat, [np.cross(b, c) / 6.0 for _, b, c in corners], n_points)
+    return gA, gV
+
+
 def area_volume_gradients(P: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """∂A/∂P and ∂V/∂P (N, 3) of the flat triangulation ``flat`` (T, 3) through points P:
-    ∂a/∂p0 = ½ (p1 - p2) × n̂ and ∂V/∂p0 = (p1 × p2)/6 per triangle, cyclically."""
-    p0, p1, p2 = P[flat[:, 0]], P[flat[:, 1]], P[flat[:, 2]]
-    n = np.cross(p1 - p0, p2 - p0)
-    nh = n / np.linalg.norm(n, axis=1)[:, None]
-    gA = np.zeros_like(P)
-    gV = np.zeros_like(P)
-    for k, (a, b, c) in enumerate(((p0, p1, p2), (p1, p2, p0), (p2, p0, p1))):
-        np.add.at(gA, flat[:, k], 0.5 * np.cross(b - c, nh))
-        np.add.at(gV, flat[:, k], np.cross(b, c) / 6.0)
-    return gA, gV
+    ∂a/∂p0 = ½ (p1 - p2) × n̂ and ∂V/∂p0 = (p1 × p2)/6 per triangle, cyclically (about the
+    points' mean: the gradient of a closed surface's volume does not depend on the origin)."""
+    P = np.asarray(P, dtype=np.float64)
+    flat = np.asarray(flat, dtype=np.int64)
+    p0, p1, p2, n = _flat_normals(P, flat)
+    return _flat_gradients(p0, p1, p2, n, flat, P.shape[0])
 
 
 def area_volume_with_gradients(P: np.ndarray, triangles: np.ndarray):
     """(A, V, ∂A/∂P, ∂V/∂P): area and volume of the actual (flat or 6-node) triangles and the
     gradients of their :func:`flat_triangles` (exact for flat meshes)."""
-    A, V = area_volume(P, triangles)
-    return (A, V, *area_volume_gradients(P, flat_triangles(triangles)))
+    P = np.asarray(P, dtype=np.float64)
+    tri = np.asarray(triangles, dtype=np.int64)
+    if tri.shape[1] == 3:  # one set of cross products for all four
+        p0, p1, p2, n = _flat_normals(P, tri)
+        return (*_flat_area_volume(p0, p1, p2, n),
+                *_flat_gradients(p0, p1, p2, n, tri, P.shape[0]))
+    A, V = area_volume(P, tri)
+    return (A, V, *area_volume_gradients(P, flat_triangles(tri)))
 
 
 def measures(points: np.ndarray, triangles: np.ndarray) -> ShapeMeasures:
