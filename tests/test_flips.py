@@ -273,3 +273,31 @@ def test_a_flipping_run_leaves_the_edges_its_recent_flips_made(tmp_path, monkeyp
     assert len(calls) == full
     assert np.array_equal(load_checkpoint(tmp_path / "a" / "checkpoint.npz")[0].points,
                           load_checkpoint(tmp_path / "b" / "checkpoint.npz")[0].points)
+
+
+def test_a_flipping_run_flips_at_most_every_flip_interval(tmp_path, monkeypatch):
+    """Edge flips restart the history, and the new operators' transient costs the adaptive
+    steps small steps (vesifem.dynamics.run.FLIP_INTERVAL): a run flips again only
+    FLIP_INTERVAL (reported units) after its last flips. 162-node tank-treading in steps
+    of 0.01 below FLIP_INTERVAL, flips below 20° from the first step: the history restarts at
+    least that far apart, and with the interval set to 0 after consecutive steps."""
+    import importlib
+
+    run_module = importlib.import_module("vesifem.dynamics.run")
+    times: list[float] = []
+    real = run_module.restart_history
+
+    def spy(state):
+        times.append(state.t)
+        return real(state)
+
+    monkeypatch.setattr(run_module, "restart_history", spy)
+    scene = _tank_treading(20.0, 0.6, time={"dt": 0.01})
+    assert 0.01 < run_module.FLIP_INTERVAL
+    run_module.run(scene, out=tmp_path / "a", progress=False)
+    gaps = np.diff(np.array(times) * scene.time_scale)
+    assert len(times) >= 3 and gaps.min() >= run_module.FLIP_INTERVAL * (1 - 1e-9), gaps
+    times.clear()
+    monkeypatch.setattr(run_module, "FLIP_INTERVAL", 0.0)
+    run_module.run(scene, out=tmp_path / "b", progress=False)
+    assert np.diff(np.array(times) * scene.time_scale).min() < 0.011

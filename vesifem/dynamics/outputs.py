@@ -86,6 +86,7 @@ class History:
     rejected: float = 0.0
     wall_seconds: float = 0.0  # of the run, all its processes, when the checkpoint was written
     frozen_since: float = float("nan")  # when the frozen edges' first flips were made (reported)
+    flipped_at: float = float("nan")  # when the last edge flips were made (reported)
 
 
 def save_checkpoint(path: Path, state: VesicleState, history: History,

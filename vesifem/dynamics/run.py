@@ -91,6 +91,20 @@ logger = logging.getLogger(__name__)
 #: smallest angle fell to 14.5° at γ̇t 0.5, below its 15° bound)
 FROZEN_SPAN = 0.05
 
+#: the shortest interval (reported units) between two accepted steps that flip edges
+#: (_Run.flip_edges): each flip restarts the multistep history and brings the new operators'
+#: mesh-scale transient, which the adaptive steps resolve, so flips after every step keep
+#: the steps at the transient's scale. Measured on the 2562-node v = 0.725, Ca = 0.043 wall
+#: run (tol 2.5e-4, flips below 10°) after its transition, from its checkpoint at γ̇t 6.0:
+#: with flips after every step the smallest angle stayed at 8.8-9.9°, ≈ 30 barely
+#: non-Delaunay edges flipped after each step and the steps fell to γ̇Δt 7e-4 (GMRES ≈ 90
+#: iterations per step on the lagged preconditioner); without flips they were back at 0.03
+#: by γ̇t 6.4 (the smallest angle 8.0-8.1°); with this interval three passes (1566, 280 and
+#: 369 flips at γ̇t 6.21, 6.25, 6.28) lifted the smallest angle to 11.2°, and the steps grew
+#: again from 6e-4 to 6.8e-3 by 6.31. Shorter than FROZEN_SPAN, so that the next flips still
+#: leave the edges that the last ones made
+FLIP_INTERVAL = 0.025
+
 
 @dataclass
 class Result:
@@ -359,7 +373,8 @@ class _Run:
 
     def flip_edges(self) -> None:
         """Edge flips after an accepted step whose smallest angle is below ``[model]
-        flip_angle`` (:mod:`vesifem.geometry.flips`); the area and volume are then restored
+        flip_angle`` (:mod:`vesifem.geometry.flips`), at least :data:`FLIP_INTERVAL` after the
+        last ones (``History.flipped_at``, checkpointed); the area and volume are then restored
         as after a step, the operator and model rebuilt and the multistep history restarted.
 
         An edge that flips made is not flipped again while the smallest angle stays below
@@ -379,12 +394,13 @@ class _Run:
         if len(self.frozen_edges) and (not below or t_rep >= self.history.frozen_since
                                        + FROZEN_SPAN * (1 - 1e-12)):
             self.frozen_edges = np.zeros((0, 2), dtype=np.int64)
-        if not below:
+        if not below or t_rep < self.history.flipped_at + FLIP_INTERVAL * (1 - 1e-12):
             return
         t0 = time.perf_counter()
         tri, n = delaunay_flips(P, self.mesh.triangles, frozen=self.frozen_edges)
         if n:
             self.flips += n
+            self.history = replace(self.history, flipped_at=t_rep)
             if not len(self.frozen_edges):
                 self.history = replace(self.history, frozen_since=t_rep)
             reference_area = self.model.reference_area
