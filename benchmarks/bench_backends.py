@@ -22,10 +22,12 @@ bench_backends_throughput.csv.
 
 Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
 [--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]
-[--near-ratios element 1.5] [--steps-out NAME.csv]``
+[--near-ratios element 1.5] [--steps-out NAME.csv] [--coarse-modes 0 36]``
 (``--compare-levels``: step cases also run with each preconditioner forced, the dense LU
 and the sparse near-field LU, to place ``DENSE_LU_MAX``; ``--near-ratios``: each step case
-with each adaptive-quadrature radius, ``element`` being the element's default).
+with each adaptive-quadrature radius, ``element`` being the element's default;
+``--coarse-modes``: the near-field LU's cases with each number of coarse modes of
+:class:`vesifem.dynamics.semi_implicit.CoarseCorrected`, 0 for the near-field LU alone).
 """
 
 from __future__ import annotations
@@ -93,9 +95,13 @@ def apply_case(level: int, backend: str) -> dict:
 
 
 def step_case(level: int, steps: int, preconditioner: str = "auto",
-              near_ratio: str = "element") -> dict:
+              near_ratio: str = "element", coarse_modes: int | None = None) -> dict:
     from vesifem.bem import BemOptions
     from vesifem.dynamics.model import DENSE_LU_MAX, VesicleModel
+    from vesifem.dynamics.semi_implicit import COARSE_VELOCITY_MODES
+
+    if coarse_modes is None:
+        coarse_modes = COARSE_VELOCITY_MODES
     from vesifem.operators import make_operator
 
     t_start = time.perf_counter()
@@ -105,7 +111,8 @@ def step_case(level: int, steps: int, preconditioner: str = "auto",
                          volume_constraint=True,
                          bem_options=BemOptions(backend="auto", near_ratio=_ratio(near_ratio)),
                          dense_lu_max={"auto": DENSE_LU_MAX, "near": 0,
-                                       "dense": 10**9}[preconditioner])
+                                       "dense": 10**9}[preconditioner],
+                         coarse_modes=coarse_modes)
     X = P.copy()
     its, bem, tension = [], [], []
     dt = 0.025
@@ -124,6 +131,7 @@ def step_case(level: int, steps: int, preconditioner: str = "auto",
     return dict(nodes=P.shape[0], threads=numba.get_num_threads(),
                 backend=resolve_backend(P.shape[0], model.bem_options),
                 preconditioner="dense LU" if dense_lu else "near-field LU",
+                coarse_modes=0 if dense_lu else coarse_modes,
                 near_ratio=near_ratio, steps=steps,
                 s_per_step=total / steps, bem_s=float(np.median(bem)),
                 solve_s=float(np.median(tension)), gmres_median=float(np.median(its)),
@@ -219,7 +227,7 @@ def _ratio(near_ratio: str) -> float | None:
 
 
 def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("element",),
-         steps_out="bench_backends_steps.csv", threads=1):
+         steps_out="bench_backends_steps.csv", threads=1, coarse_modes=(None,)):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
@@ -243,11 +251,13 @@ def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("eleme
         [(lv, pre) for lv in compare_levels for pre in ("dense", "near")]
     for level, pre in runs if "steps" in tables else []:
         for ratio in near_ratios:
-            row = _sub(["--step", str(level), str(steps), pre, ratio], threads=threads)
-            if row:
-                step_rows.append(row)
-                print(json.dumps(row))
-                write_csv(OUT / steps_out, step_rows)
+            for modes in coarse_modes if pre != "dense" else (None,):
+                row = _sub(["--step", str(level), str(steps), pre, ratio,
+                            "default" if modes is None else str(modes)], threads=threads)
+                if row:
+                    step_rows.append(row)
+                    print(json.dumps(row))
+                    write_csv(OUT / steps_out, step_rows)
     if "throughput" not in tables:
         return
     tp = _sub(["--throughput"], threads=1)
@@ -262,7 +272,8 @@ if __name__ == "__main__":
         print(json.dumps(throughput()))
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
         print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
-                                   sys.argv[5])))
+                                   sys.argv[5],
+                                   None if sys.argv[6] == "default" else int(sys.argv[6]))))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
@@ -280,6 +291,10 @@ if __name__ == "__main__":
                         help="file name of the steps table in benchmarks/output")
         ap.add_argument("--threads", type=int, default=1,
                         help="threads of the step cases (numba, BLAS; 1: as a sweep worker)")
+        ap.add_argument("--coarse-modes", type=int, nargs="+", default=None,
+                        help="step cases with the near-field LU run with each number of "
+                        "coarse modes (0: the near-field LU alone; default: the model's)")
         a = ap.parse_args()
         main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels,
-             a.near_ratios, a.steps_out, a.threads)
+             a.near_ratios, a.steps_out, a.threads,
+             tuple(a.coarse_modes) if a.coarse_modes else (None,))

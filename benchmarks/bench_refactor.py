@@ -15,12 +15,14 @@ solve and factorisation seconds, GMRES iterations, factorisations.
 
 With ``--prices``: the price of one factorisation in GMRES iterations for each factoriser
 (:func:`~vesifem.dynamics.semi_implicit.dense_lu` where the backend stores G and the system
-has at most 11000 unknowns, :func:`~vesifem.dynamics.semi_implicit.near_field_lu`), measured
+has at most 11000 unknowns, :func:`~vesifem.dynamics.semi_implicit.near_field_lu`, and the
+near-field LU with its coarse correction,
+:class:`~vesifem.dynamics.semi_implicit.CoarseCorrected`), measured
 on the initial system of each level, written to benchmarks/output/bench_refactor_prices.csv
 (the data of :func:`~vesifem.dynamics.semi_implicit.near_field_cost`).
 
 Run: ``.venv/bin/python benchmarks/bench_refactor.py [--levels 3 4] [--steps 20]`` and
-``... --prices --levels 2 3 4 5``.
+``... --prices --levels 2 3 4 5 [--prices-out NAME.csv]``.
 """
 
 from __future__ import annotations
@@ -116,7 +118,8 @@ def price_case(level: int, dt: float) -> dict:
     row = dict(nodes=P.shape[0], size=system.size,
                backend=resolve_backend(P.shape[0], model.bem_options),
                matvec_s=_median_seconds(lambda: system.matvec(z), 10))
-    factorisers = {"near_field_lu": si.near_field_lu}
+    factorisers = {"near_field_lu": si.near_field_lu,
+                   "coarse_corrected": si.CoarseCorrected(si.near_field_lu, op.tension_nodes)}
     if system.G.dense() is not None and system.size <= 11000:
         factorisers["dense_lu"] = si.dense_lu
     for name, factorise in factorisers.items():
@@ -153,8 +156,8 @@ def _rows(cases: list[list[str]], table: str) -> None:
         write_csv(OUT / table, rows)
 
 
-def prices(levels, dt):
-    _rows([["--price", str(level), str(dt)] for level in levels], "bench_refactor_prices.csv")
+def prices(levels, dt, table="bench_refactor_prices.csv"):
+    _rows([["--price", str(level), str(dt)] for level in levels], table)
 
 
 def main(levels, steps, dt):
@@ -175,8 +178,10 @@ if __name__ == "__main__":
         ap.add_argument("--dt", type=float, default=0.025)
         ap.add_argument("--prices", action="store_true",
                         help="the factorisation price table instead of the policy table")
+        ap.add_argument("--prices-out", default="bench_refactor_prices.csv",
+                        help="file name of the price table in benchmarks/output")
         a = ap.parse_args()
         if a.prices:
-            prices(a.levels, a.dt)
+            prices(a.levels, a.dt, a.prices_out)
         else:
             main(a.levels, a.steps, a.dt)

@@ -114,6 +114,33 @@ def test_an_inexact_preconditioner_is_charged_only_what_its_age_adds(price, slop
     assert cost <= 1.1 * _best_fixed_cycle(price, iterations, steps)
 
 
+@pytest.mark.parametrize("f", [1.5, 1 / 1.5])
+def test_a_mispriced_factorisation_costs_what_the_square_root_rule_says(f):
+    """The coarse-corrected near-field LU is priced as the near-field LU
+    (:class:`~vesifem.dynamics.semi_implicit.CoarseCorrected`: 41 against 27 iterations'
+    worth at 10242 nodes). Priced f R instead of R, the policy keeps a cycle √f times the
+    best, which for linear growth costs (√f + 1/√f)/2 times the least (1.02 at f = 1.5);
+    checked with the true price R charged per factorisation and the slack of the exactly
+    priced test above (1.1)."""
+    price, slope = 30.0, 0.6
+
+    def iterations(age):
+        return 12 + slope * age  # inexact even when fresh, as the near-field LU
+
+    steps = 400
+    pre = _policy(f * price, refactor_every=10**6, max_iterations=10**6)
+    total = 0.0
+    age = 0
+    for _ in range(steps):
+        _, fresh = pre.preconditioner(_System(), 0.1)
+        age = 0 if fresh else age + 1
+        total += iterations(age)
+        pre.record(iterations(age))
+    cost = total + price * pre.factorisations
+    bound = (np.sqrt(f) + 1 / np.sqrt(f)) / 2
+    assert cost <= 1.1 * bound * _best_fixed_cycle(price, iterations, steps)
+
+
 @pytest.mark.parametrize("jump", [5.0, 40.0, 200.0])
 def test_any_growth_costs_at_most_the_ski_rental_bound(jump):
     def iterations(age):  # flat, then a jump: the worst case of rent or buy

@@ -182,6 +182,17 @@ class SingleLayerOperator(ABC):
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
         return self.matvec(x)
 
+    def matmat(self, W: np.ndarray) -> np.ndarray:
+        """G W for k flat node-major columns W (3N, k) -> (3M, k).
+
+        Where the backend stores its matrix, one BLAS product in the stored precision (in
+        float32 for the default single-precision matrix: 2^-24 relative per rounding, for
+        preconditioners, not the Krylov operator itself); else k applies."""
+        A = self.dense()
+        if A is not None:
+            return np.asarray(A @ np.asarray(W, dtype=A.dtype), dtype=np.float64)
+        return np.column_stack([self.matvec(W[:, j]) for j in range(W.shape[1])])
+
     def dense(self) -> np.ndarray | None:
         """The (3M, 3N) matrix if this backend stores it, else None."""
         return None

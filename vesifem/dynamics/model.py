@@ -38,6 +38,8 @@ from vesifem.bem.backends import SingleLayerOperator, make_single_layer
 from vesifem.conventions import FLOW_AXIS, WALL_AXIS
 from vesifem.dynamics.regularize import vertex_normals
 from vesifem.dynamics.semi_implicit import (
+    COARSE_VELOCITY_MODES,
+    CoarseCorrected,
     LaggedFactorisation,
     SaddleSystem,
     dense_lu,
@@ -146,6 +148,9 @@ class VesicleModel:
             preconditioner beyond this many nodes.
         tangential_motion: λ in [0, 1] of :meth:`node_velocity` (0: the points move with
             the membrane).
+        coarse_modes: smooth velocity modes of the near-field LU's coarse correction
+            (:class:`~vesifem.dynamics.semi_implicit.CoarseCorrected`; 0: the near-field LU
+            alone).
     """
 
     def __init__(self, operator: SurfaceOperator, wall: bool = False, shear_rate: float = 0.0,
@@ -154,7 +159,8 @@ class VesicleModel:
                  bem_options: BemOptions | None = None, gmres_maxiter: int = 400,
                  volume_constraint: bool = False, dense_lu_max: int = DENSE_LU_MAX,
                  tension_near_field_min: int = TENSION_NEAR_FIELD_MIN,
-                 tangential_motion: float = 0.0):
+                 tangential_motion: float = 0.0,
+                 coarse_modes: int = COARSE_VELOCITY_MODES):
         if shear_rate < 0 or not np.isfinite(shear_rate):
             raise ValueError(f"the shear rate must be finite and >= 0, got {shear_rate}")
         self.op = operator
@@ -177,8 +183,9 @@ class VesicleModel:
             raise ValueError(f"tangential_motion must lie in [0, 1], got {tangential_motion}")
         self.tangential_motion = float(tangential_motion)
         dense = self.bem.n_dofs <= self.dense_lu_max
+        near = CoarseCorrected(near_field_lu, operator.tension_nodes, coarse_modes)
         self.preconditioner = LaggedFactorisation(
-            factorise=dense_lu if dense else near_field_lu,
+            factorise=dense_lu if dense else near,
             cost=factorisation_cost if dense else near_field_cost)
 
     # -- pieces --------------------------------------------------------------------------------

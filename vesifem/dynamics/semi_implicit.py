@@ -28,6 +28,10 @@ system at an earlier step, made by one of two factorisers:
   The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
   absorbs the smooth remainder in a number of iterations that grows slowly with N
   (tests/test_bem_backends.py asserts the bound from 162 to 10242 nodes).
+
+  :class:`CoarseCorrected` (the model's default beyond the dense LU) adds a Galerkin
+  correction on the smoothest Laplace-Beltrami modes, which supplies what the far field does
+  to them: at 2562 nodes the GMRES iterations fall from a median of 24.5 to 13.5 per step.
 """
 
 from __future__ import annotations
@@ -103,6 +107,19 @@ class SaddleSystem:
         load = self.dt_kappa * self.bilaplacian(v) - self.tension_force(g)
         top = self.L3 @ z[: 3 * self.n] + self.G @ load.ravel()
         return np.concatenate([top, self.D @ z[: 3 * self.n]])
+
+    def matmat(self, Z: np.ndarray) -> np.ndarray:
+        """The system times k columns Z (size, k) -> (size, k), with one single-layer
+        product for all of them (:meth:`SingleLayerOperator.matmat`: in the stored matrix's
+        precision)."""
+        n, n3 = self.n, 3 * self.n
+        k = Z.shape[1]
+        V, g = Z[:n3], Z[n3:]
+        # a (3N, k) node-major block viewed as (N, 3k): the scalar operators act on its rows
+        load = self.dt_kappa * self.bilaplacian(V.reshape(n, 3 * k)) \
+            + self.mass.solve((self.DT @ g).reshape(n, 3 * k))
+        top = self.L3 @ V + self.G.matmat(load.reshape(n3, k))
+        return np.vstack([top, self.D @ V])
 
     def operator(self) -> sla.LinearOperator:
         return sla.LinearOperator((self.size, self.size), matvec=self.matvec, dtype=np.float64)
@@ -212,6 +229,113 @@ def near_field_lu(system: SaddleSystem):
         return np.concatenate([z[:n3], z[m:]])
 
     return solve
+
+
+#: smooth velocity modes (per component) of :class:`CoarseCorrected`: the spherical
+#: harmonics of degree <= 5 on a sphere. Measured (experiment, 2026-12-21: wall shear,
+#: oblate v = 0.635, dt = 0.025, GMRES iterations of the first 10 semi-implicit steps, lagged
+#: near-field LU, as many tension modes as velocity modes): 642 nodes 20-25 without, 10-22
+#: with 16 modes, 12-18 with 36, 11-19 with 64; 2562 nodes 19-60 (median 32.5) without,
+#: 10-31 (median 18) with 36, 9-24 (median 18) with 100
+COARSE_VELOCITY_MODES = 36
+#: smooth tension modes of :class:`CoarseCorrected`. Few: the coarse saddle problem must stay
+#: inf-sup stable (36 velocity modes with 100 tension modes diverged at 642 nodes; 0, 9, 16
+#: and 36 gave 13-18, 12-15, 12-15, 12-17 iterations)
+COARSE_TENSION_MODES = 9
+
+
+def smooth_modes(K: sp.spmatrix, M: sp.spmatrix, m: int) -> np.ndarray:
+    """(N, m) the m lowest eigenvectors of K u = λ M u (the Laplace-Beltrami operator's
+    smoothest modes, the constant first), M-orthonormal, by shift-invert Lanczos (ARPACK)
+    from a fixed start vector, so that a rebuilt (resumed) factorisation gets the same modes.
+
+    Args:
+        K: (N, N) stiffness (symmetric positive semi-definite, constants in its kernel).
+        M: (N, N) mass matrix (symmetric positive definite).
+        m: modes wanted (at most N - 2).
+    """
+    n = K.shape[0]
+    m = min(int(m), n - 2)
+    area = float(M.sum())
+    # a shift below the spectrum, relative to the lowest non-zero eigenvalue (2/R² on a
+    # sphere of area 4πR²): K - σM is then positive definite
+    w, V = sla.eigsh(sp.csc_matrix(K), k=m, M=sp.csc_matrix(M), sigma=-1.0 / area,
+                     which="LM", v0=np.linspace(1.0, 2.0, n))
+    return np.ascontiguousarray(V[:, np.argsort(w)])
+
+
+class CoarseCorrected:
+    """Factoriser: a base factoriser (the sparse :func:`near_field_lu`) with a coarse
+    correction on the smooth modes, where the single-layer backend stores its matrix.
+
+    The near-field LU misses the far part of G, which acts on every mode but matters for
+    the smooth ones (its GMRES iterations hardly change when the near field is widened from
+    1 to 2 element diameters: 20 and 20 at 642 nodes); a Galerkin problem on a coarse space
+    Z of smooth fields, the lowest ``velocity_modes`` Laplace-Beltrami eigenvectors (each
+    velocity component) and ``tension_modes`` of them at the tension nodes (plus the further
+    multipliers, the volume's), supplies them:
+
+        c = (Zᵀ A Z)⁻¹ Zᵀ r,   z = Z c + P_near (r - A Z c)
+
+    (the coarse solve first, then the near-field LU on what is left: one preconditioner
+    solve costs one near-field solve and two (size, k) products). A Z is made once per
+    factorisation by one single-layer product of k ≈ 120 columns
+    (:meth:`SaddleSystem.matmat`, float32 BLAS), lagged with the factorisation as the
+    near-field LU is. Where G is not stored (matrix-free corrected, FMM) A Z would cost k
+    applies: the base factoriser alone is returned.
+
+    Its price is that of the near-field LU (:func:`near_field_cost`): measured as there
+    (``benchmarks/bench_refactor.py --prices``, one core,
+    ``bench_refactor_prices_1221_coarse.csv``) it is 33, 31, 37 and 41 iterations' worth at
+    162, 642, 2562 and 10242 nodes against the near-field LU's 28, 30, 35 and 27 in the same
+    run (the set-up is a few per cent of the sparse LU's up to 2562 nodes; at 10242 the
+    product with the stored 3.8 GB matrix adds 5 s to 10 s). A price off by a factor f
+    makes the cycle √f times the best one, which for linearly growing iterations costs
+    (√f + 1/√f)/2 times the least: 1.02 for the 1.5 of 10242 nodes.
+
+    Args:
+        base: SaddleSystem -> solve of the local preconditioner.
+        tension_nodes: (n_t,) the nodes of the tension unknowns (the first n_t rows of D).
+        velocity_modes, tension_modes: coarse modes (0 velocity modes: the base alone).
+    """
+
+    def __init__(self, base: Callable[[SaddleSystem], Callable[[np.ndarray], np.ndarray]],
+                 tension_nodes: np.ndarray, velocity_modes: int = COARSE_VELOCITY_MODES,
+                 tension_modes: int = COARSE_TENSION_MODES):
+        self.base = base
+        self.tension_nodes = np.asarray(tension_nodes, dtype=np.int64)
+        self.velocity_modes = int(velocity_modes)
+        self.tension_modes = int(tension_modes)
+
+    def space(self, system: SaddleSystem) -> np.ndarray:
+        """(size, 3 m_v + m_t + n_extra) the coarse space Z, block-diagonal: the smooth
+        modes ⊗ I3 in the velocity rows, the tension modes at the tension rows, unit vectors
+        for the remaining multipliers."""
+        n, n3, nc = system.n, 3 * system.n, system.D.shape[0]
+        nt = self.tension_nodes.size
+        mv = min(self.velocity_modes, n - 2)
+        mt = min(self.tension_modes, mv, nt)
+        U = smooth_modes(system.K, system.mass.M, mv)
+        Z = np.zeros((system.size, 3 * mv + mt + nc - nt))
+        for k in range(3):
+            Z[k:n3:3, k * mv:(k + 1) * mv] = U
+        Z[n3:n3 + nt, 3 * mv:3 * mv + mt] = U[self.tension_nodes, :mt]
+        Z[n3 + nt:, 3 * mv + mt:] = np.eye(nc - nt)
+        return Z
+
+    def __call__(self, system: SaddleSystem) -> Callable[[np.ndarray], np.ndarray]:
+        solve = self.base(system)
+        if self.velocity_modes <= 0 or system.G.dense() is None:
+            return solve
+        Z = self.space(system)
+        AZ = system.matmat(Z)
+        coarse = dense_la.lu_factor(Z.T @ AZ, check_finite=True)
+
+        def apply(r: np.ndarray) -> np.ndarray:
+            c = dense_la.lu_solve(coarse, Z.T @ r, check_finite=False)
+            return Z @ c + solve(r - AZ @ c)
+
+        return apply
 
 
 def factorisation_cost(size: int) -> float:
