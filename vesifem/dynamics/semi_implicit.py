@@ -278,7 +278,8 @@ class CoarseCorrected:
         c = (Zᵀ A Z)⁻¹ Zᵀ r,   z = Z c + P_near (r - A Z c)
 
     (the coarse solve first, then the near-field LU on what is left: one preconditioner
-    solve costs one near-field solve and two (size, k) products). A Z is made once per
+    solve costs one near-field solve, one dense (size, k) product and two with the sparse
+    Z). A Z is made once per
     factorisation by one single-layer product of k ≈ 120 columns
     (:meth:`SaddleSystem.matmat`, float32 BLAS), lagged with the factorisation as the
     near-field LU is. Where G is not stored (matrix-free corrected, FMM) A Z would cost k
@@ -330,10 +331,12 @@ class CoarseCorrected:
         Z = self.space(system)
         AZ = system.matmat(Z)
         coarse = dense_la.lu_factor(Z.T @ AZ, check_finite=True)
+        Zs = sp.csr_matrix(Z)  # a quarter of its entries are non-zero (three components)
+        ZsT = Zs.T.tocsr()
 
         def apply(r: np.ndarray) -> np.ndarray:
-            c = dense_la.lu_solve(coarse, Z.T @ r, check_finite=False)
-            return Z @ c + solve(r - AZ @ c)
+            c = dense_la.lu_solve(coarse, ZsT @ r, check_finite=False)
+            return Zs @ c + solve(r - AZ @ c)
 
         return apply
 
