@@ -130,3 +130,37 @@ def test_the_coarse_correction_cuts_the_near_field_iterations(operator):
     assert coarse <= 0.75 * near
     v0, v1 = fields[0].velocity, fields[1].velocity
     assert np.abs(v0 - v1).max() < 100 * rtol * np.abs(v1).max()
+
+
+def test_a_coarse_level_that_cannot_be_built_leaves_the_near_field_lu(monkeypatch, caplog, rng):
+    """ARPACK not converging, or a singular Galerkin matrix (here: a coarse space with a
+    repeated column), is logged and the near-field LU is used alone, instead of a step that
+    fails."""
+    import scipy.sparse.linalg as sla
+
+    from vesifem.dynamics import semi_implicit as si
+
+    system = oblate_saddle_system()
+    r = rng.normal(size=system.size)
+    alone = near_field_lu(system)(r)
+
+    def no_convergence(*args, **kwargs):
+        raise sla.ArpackNoConvergence("no convergence (test)", np.zeros(0), np.zeros((0, 0)))
+
+    with monkeypatch.context() as m:
+        m.setattr(si, "smooth_modes", no_convergence)
+        with caplog.at_level("WARNING", logger="vesifem.dynamics.semi_implicit"):
+            got = CoarseCorrected(near_field_lu, np.arange(system.n))(system)(r)
+    assert np.array_equal(got, alone)
+    assert "did not converge" in caplog.text
+
+    class Repeated(CoarseCorrected):
+        def space(self, system):
+            Z = super().space(system)
+            return np.hstack([Z, Z[:, :1]])
+
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="vesifem.dynamics.semi_implicit"):
+        got = Repeated(near_field_lu, np.arange(system.n))(system)(r)
+    assert np.array_equal(got, alone)
+    assert "singular" in caplog.text

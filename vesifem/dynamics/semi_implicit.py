@@ -36,6 +36,7 @@ system at an earlier step, made by one of two factorisers:
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -48,6 +49,8 @@ import scipy.sparse.linalg as sla
 from vesifem.bem.backends import SingleLayerOperator
 from vesifem.linalg import sparse_lu
 from vesifem.operators import MassSolver
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,9 +331,21 @@ class CoarseCorrected:
         solve = self.base(system)
         if self.velocity_modes <= 0 or system.G.dense() is None:
             return solve
-        Z = self.space(system)
+        try:
+            Z = self.space(system)
+        except sla.ArpackError as exc:  # (ArpackNoConvergence is one)
+            logger.warning("coarse correction skipped, the smooth modes did not converge "
+                           "(%s): the near-field LU alone", exc)
+            return solve
         AZ = system.matmat(Z)
-        coarse = dense_la.lu_factor(Z.T @ AZ, check_finite=True)
+        Ac = Z.T @ AZ
+        coarse = dense_la.lu_factor(Ac, check_finite=False)
+        pivots = np.abs(np.diag(coarse[0]))
+        # (a regular one: 2e-8 at 2562 nodes, dt = 1; one exactly singular: rounding, 1e-17)
+        if not (np.isfinite(coarse[0]).all() and pivots.min() > 1e-14 * pivots.max()):
+            logger.warning("coarse correction skipped, its Galerkin matrix is singular: the "
+                           "near-field LU alone")
+            return solve
         Zs = sp.csr_matrix(Z)  # a quarter of its entries are non-zero (three components)
         ZsT = Zs.T.tocsr()
 
