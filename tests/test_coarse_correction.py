@@ -164,3 +164,29 @@ def test_a_coarse_level_that_cannot_be_built_leaves_the_near_field_lu(monkeypatc
         got = Repeated(near_field_lu, np.arange(system.n))(system)(r)
     assert np.array_equal(got, alone)
     assert "singular" in caplog.text
+
+
+def test_the_explicit_tension_solve_gets_the_coarse_correction_too():
+    """The explicit schemes' tension solve (162 nodes, near-field preconditioner forced,
+    GMRES to 1e-8): at least a quarter fewer iterations with the coarse correction (measured
+    10 against 18; 2562 nodes 18 against 43), the same velocity to 100 times the
+    tolerance."""
+    from vesifem.bem import BemOptions
+    from vesifem.dynamics.model import VesicleModel
+    from vesifem.dynamics.prepare import spheroid_mesh
+    from vesifem.operators import make_operator
+
+    mesh = spheroid_mesh(0.635, "oblate", 2, 1)
+    op = make_operator("fem-p1-lumped", mesh)
+    X = np.asarray(mesh.points).copy()
+    X[:, 1] += 1.1 - X[:, 1].mean()
+    rtol = 1e-8
+    fields = [VesicleModel(op, wall=True, shear_rate=2.0, volume_constraint=True,
+                           bem_options=BemOptions(backend="corrected"),
+                           tension_near_field_min=0, gmres_rtol=rtol,
+                           coarse_modes=m).solve(X)
+              for m in (0, COARSE_VELOCITY_MODES)]
+    near, coarse = (f.gmres_iterations for f in fields)
+    assert coarse <= 0.75 * near
+    v0, v1 = fields[0].velocity, fields[1].velocity
+    assert np.abs(v0 - v1).max() < 100 * rtol * np.abs(v1).max()

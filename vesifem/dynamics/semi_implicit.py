@@ -316,15 +316,14 @@ class CoarseCorrected:
         modes ⊗ I3 in the velocity rows, the tension modes at the tension rows, unit vectors
         for the remaining multipliers."""
         n, n3, nc = system.n, 3 * system.n, system.D.shape[0]
-        nt = self.tension_nodes.size
         mv = min(self.velocity_modes, n - 2)
-        mt = min(self.tension_modes, mv, nt)
+        mt = min(self.tension_modes, mv, self.tension_nodes.size)
         U = smooth_modes(system.K, system.mass.M, mv)
-        Z = np.zeros((system.size, 3 * mv + mt + nc - nt))
+        Zt = tension_space(U[:, :mt], self.tension_nodes, nc)
+        Z = np.zeros((system.size, 3 * mv + Zt.shape[1]))
         for k in range(3):
             Z[k:n3:3, k * mv:(k + 1) * mv] = U
-        Z[n3:n3 + nt, 3 * mv:3 * mv + mt] = U[self.tension_nodes, :mt]
-        Z[n3 + nt:, 3 * mv + mt:] = np.eye(nc - nt)
+        Z[n3:, 3 * mv:] = Zt
         return Z
 
     def __call__(self, system: SaddleSystem) -> Callable[[np.ndarray], np.ndarray]:
@@ -337,23 +336,49 @@ class CoarseCorrected:
             logger.warning("coarse correction skipped, the smooth modes did not converge "
                            "(%s): the near-field LU alone", exc)
             return solve
-        AZ = system.matmat(Z)
-        Ac = Z.T @ AZ
-        coarse = dense_la.lu_factor(Ac, check_finite=False)
-        pivots = np.abs(np.diag(coarse[0]))
-        # (a regular one: 2e-8 at 2562 nodes, dt = 1; one exactly singular: rounding, 1e-17)
-        if not (np.isfinite(coarse[0]).all() and pivots.min() > 1e-14 * pivots.max()):
-            logger.warning("coarse correction skipped, its Galerkin matrix is singular: the "
-                           "near-field LU alone")
-            return solve
-        Zs = sp.csr_matrix(Z)  # a quarter of its entries are non-zero (three components)
-        ZsT = Zs.T.tocsr()
+        apply = two_level(solve, Z, system.matmat(Z))
+        return solve if apply is None else apply
 
-        def apply(r: np.ndarray) -> np.ndarray:
-            c = dense_la.lu_solve(coarse, ZsT @ r, check_finite=False)
-            return Zs @ c + solve(r - AZ @ c)
 
-        return apply
+def two_level(solve: Callable[[np.ndarray], np.ndarray], Z: np.ndarray,
+              AZ: np.ndarray) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The coarse-first two-level preconditioner of A: r -> Z c + solve(r - A Z c) with
+    c = (Zᵀ A Z)⁻¹ Zᵀ r (:class:`CoarseCorrected`).
+
+    Args:
+        solve: r (n,) -> the local preconditioner's approximation of A⁻¹ r.
+        Z: (n, k) the coarse space.
+        AZ: (n, k) A Z.
+
+    Returns:
+        The preconditioner's solve, or None (logged) where Zᵀ A Z is singular.
+    """
+    coarse = dense_la.lu_factor(Z.T @ AZ, check_finite=False)
+    pivots = np.abs(np.diag(coarse[0]))
+    # (a regular one: 2e-8 at 2562 nodes, dt = 1; one exactly singular: rounding, 1e-17)
+    if not (np.isfinite(coarse[0]).all() and pivots.min() > 1e-14 * pivots.max()):
+        logger.warning("coarse correction skipped, its Galerkin matrix is singular: the "
+                       "local preconditioner alone")
+        return None
+    Zs = sp.csr_matrix(Z)  # (the saddle system's: a quarter of its entries are non-zero)
+    ZsT = Zs.T.tocsr()
+
+    def apply(r: np.ndarray) -> np.ndarray:
+        c = dense_la.lu_solve(coarse, ZsT @ r, check_finite=False)
+        return Zs @ c + solve(r - AZ @ c)
+
+    return apply
+
+
+def tension_space(U: np.ndarray, tension_nodes: np.ndarray, n_constraints: int) -> np.ndarray:
+    """(n_c, m + n_c - n_t) a coarse space of the multipliers: the smooth modes U (N, m) at
+    the tension nodes (n_t,) in the first n_t rows, unit vectors for the others (the
+    volume's pressure)."""
+    nt, m = tension_nodes.size, U.shape[1]
+    Z = np.zeros((n_constraints, m + n_constraints - nt))
+    Z[:nt, :m] = U[tension_nodes]
+    Z[nt:, m:] = np.eye(n_constraints - nt)
+    return Z
 
 
 def factorisation_cost(size: int) -> float:
