@@ -292,10 +292,10 @@ class CoarseCorrected:
     (``benchmarks/bench_refactor.py --prices``, one core,
     ``bench_refactor_prices_1221_coarse.csv``) it is 33, 31, 37 and 41 iterations' worth at
     162, 642, 2562 and 10242 nodes against the near-field LU's 28, 30, 35 and 27 in the same
-    run (the set-up is a few per cent of the sparse LU's up to 2562 nodes; at 10242 the
-    product with the stored 3.8 GB matrix adds 5 s to 10 s). A price off by a factor f
-    makes the cycle √f times the best one, which for linearly growing iterations costs
-    (√f + 1/√f)/2 times the least: 1.02 for the 1.5 of 10242 nodes.
+    run (the factorisation took 0.065 / 0.369 / 1.85 / 14.9 s against 0.043 / 0.298 / 1.90 /
+    9.9 s: at 10242 nodes the product with the stored 3.8 GB matrix adds ≈ 5 s). A price
+    off by a factor f makes the cycle √f times the best one, which for linearly growing
+    iterations costs (√f + 1/√f)/2 times the least: 1.02 for the 1.5 of 10242 nodes.
 
     Args:
         base: SaddleSystem -> solve of the local preconditioner.
