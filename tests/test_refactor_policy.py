@@ -117,7 +117,7 @@ def test_an_inexact_preconditioner_is_charged_only_what_its_age_adds(price, slop
 @pytest.mark.parametrize("f", [1.5, 1 / 1.5])
 def test_a_mispriced_factorisation_costs_what_the_square_root_rule_says(f):
     """The coarse-corrected near-field LU is priced as the near-field LU
-    (:class:`~vesifem.dynamics.semi_implicit.CoarseCorrected`: 41 against 27 iterations'
+    (:class:`~vesifem.dynamics.semi_implicit.CoarseCorrected`: 52 against 35 iterations'
     worth at 10242 nodes). Priced f R instead of R, the policy keeps a cycle √f times the
     best, which for linear growth costs (√f + 1/√f)/2 times the least (1.02 at f = 1.5);
     checked with the true price R charged per factorisation and the slack of the exactly

@@ -47,7 +47,7 @@ from vesifem.dynamics.semi_implicit import (
     factorisation_cost,
     near_field_cost,
     near_field_lu,
-    smooth_modes,
+    smooth_modes_or_none,
     tension_space,
     two_level,
 )
@@ -367,14 +367,11 @@ class VesicleModel:
             return -solve(np.concatenate([np.zeros(n3), b]))[n3:]
 
         P: Callable[[np.ndarray], np.ndarray] = apply
-        if self.coarse_modes > 0 and G.dense() is not None:
-            try:
-                U = smooth_modes(self.op.stiffness(X), mass.M, self.coarse_modes)
-                Z = tension_space(U, np.asarray(self.op.tension_nodes), nc)
-                P = two_level(apply, Z, self._tension_matmat(G, D, mass, Z)) or apply
-            except sla.ArpackError as exc:
-                logger.warning("coarse correction skipped, the smooth modes did not "
-                               "converge (%s): the near-field LU alone", exc)
+        U = smooth_modes_or_none(self.op.stiffness(X), mass.M, self.coarse_modes) \
+            if self.coarse_modes > 0 and G.dense() is not None else None
+        if U is not None:
+            Z = tension_space(U, np.asarray(self.op.tension_nodes), nc)
+            P = two_level(apply, Z, self._tension_matmat(G, D, mass, Z)) or apply
         return sla.LinearOperator((nc, nc), matvec=P, dtype=np.float64)
 
     def _tension_matmat(self, G: SingleLayerOperator, D: sp.csr_matrix, mass: MassSolver,

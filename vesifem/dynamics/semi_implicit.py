@@ -267,6 +267,17 @@ def smooth_modes(K: sp.spmatrix, M: sp.spmatrix, m: int) -> np.ndarray:
     return np.ascontiguousarray(V[:, np.argsort(w)])
 
 
+def smooth_modes_or_none(K: sp.spmatrix, M: sp.spmatrix, m: int) -> np.ndarray | None:
+    """:func:`smooth_modes`, or None (logged) where ARPACK does not converge: the callers
+    then use their local preconditioner alone."""
+    try:
+        return smooth_modes(K, M, m)
+    except sla.ArpackError as exc:  # (ArpackNoConvergence is one)
+        logger.warning("coarse correction skipped, the smooth modes did not converge (%s): "
+                       "the local preconditioner alone", exc)
+        return None
+
+
 class CoarseCorrected:
     """Factoriser: a base factoriser (the sparse :func:`near_field_lu`) with a coarse
     correction on the smooth modes, where the single-layer backend stores its matrix.
@@ -290,10 +301,10 @@ class CoarseCorrected:
 
     Its price is that of the near-field LU (:func:`near_field_cost`): measured as there
     (``benchmarks/bench_refactor.py --prices``, one core,
-    ``bench_refactor_prices_1221_coarse.csv``) it is 33, 31, 37 and 41 iterations' worth at
-    162, 642, 2562 and 10242 nodes against the near-field LU's 28, 30, 35 and 27 in the same
-    run (the factorisation took 0.065 / 0.369 / 1.85 / 14.9 s against 0.043 / 0.298 / 1.90 /
-    9.9 s: at 10242 nodes the product with the stored 3.8 GB matrix adds ≈ 5 s). A price
+    ``bench_refactor_prices_1221_coarse.csv``) it is 37, 35, 36 and 52 iterations' worth at
+    162, 642, 2562 and 10242 nodes against the near-field LU's 34, 35, 33 and 35 in the same
+    run (the factorisation took 0.084 / 0.286 / 2.03 / 22.7 s against 0.065 / 0.250 / 1.51 /
+    14.3 s: at 10242 nodes the product with the stored 3.8 GB matrix adds ≈ 8 s). A price
     off by a factor f makes the cycle √f times the best one, which for linearly growing
     iterations costs (√f + 1/√f)/2 times the least: 1.02 for the 1.5 of 10242 nodes.
 
@@ -311,14 +322,16 @@ class CoarseCorrected:
         self.velocity_modes = int(velocity_modes)
         self.tension_modes = int(tension_modes)
 
-    def space(self, system: SaddleSystem) -> np.ndarray:
+    def space(self, system: SaddleSystem) -> np.ndarray | None:
         """(size, 3 m_v + m_t + n_extra) the coarse space Z, block-diagonal: the smooth
         modes ⊗ I3 in the velocity rows, the tension modes at the tension rows, unit vectors
-        for the remaining multipliers."""
+        for the remaining multipliers; None where the modes did not converge."""
         n, n3, nc = system.n, 3 * system.n, system.D.shape[0]
         mv = min(self.velocity_modes, n - 2)
         mt = min(self.tension_modes, mv, self.tension_nodes.size)
-        U = smooth_modes(system.K, system.mass.M, mv)
+        U = smooth_modes_or_none(system.K, system.mass.M, mv)
+        if U is None:
+            return None
         Zt = tension_space(U[:, :mt], self.tension_nodes, nc)
         Z = np.zeros((system.size, 3 * mv + Zt.shape[1]))
         for k in range(3):
@@ -330,13 +343,8 @@ class CoarseCorrected:
         solve = self.base(system)
         if self.velocity_modes <= 0 or system.G.dense() is None:
             return solve
-        try:
-            Z = self.space(system)
-        except sla.ArpackError as exc:  # (ArpackNoConvergence is one)
-            logger.warning("coarse correction skipped, the smooth modes did not converge "
-                           "(%s): the near-field LU alone", exc)
-            return solve
-        apply = two_level(solve, Z, system.matmat(Z))
+        Z = self.space(system)
+        apply = None if Z is None else two_level(solve, Z, system.matmat(Z))
         return solve if apply is None else apply
 
 
