@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from vesifem.dynamics.monitor import mesh_quality
-from vesifem.geometry import icosphere
-from vesifem.geometry.flips import delaunay_flips
+from vesifem.geometry import icosphere, measures
+from vesifem.geometry.flips import delaunay_flips, flip_mesh
 from vesifem.geometry.mesh import SurfaceMesh
 
 
@@ -103,16 +103,56 @@ def test_flips_refuse_a_ridge_and_curved_meshes():
         delaunay_flips(P, np.zeros((2, 6), dtype=int))
 
 
+def test_flip_mesh_of_a_flat_mesh_is_delaunay_flips():
+    P, tri = _twisted_sphere()
+    Q, new, n = flip_mesh(P, tri)
+    ref, n_ref = delaunay_flips(P, tri)
+    assert n == n_ref > 0 and np.array_equal(new, ref) and np.array_equal(Q, P)
+
+
+def test_curved_flips_put_the_new_edge_nodes_on_the_curved_surface():
+    """6-node prolate (0.8, 0.8, 1.9) with its vertices distorted tangentially by 0.15 h (on
+    the ellipsoid, edge nodes on it at their edges' midpoints): the flips give a valid
+    6-node mesh whose corner triangles are no worse in angle and better in edge ratio (as on
+    flat meshes, flips cannot move a vertex), keep every node (vertices and kept edge nodes
+    unmoved), and the new edges' nodes lie on the old curved surface, so every node is off
+    the ellipsoid by at most that surface's own interpolation error (sampled) and the
+    error converges as P2 interpolation, O(h³) (fitted order over 642 and 2562 nodes >= 2.5;
+    measured 3.9). A node at its new edge's chord midpoint would be off by the sagitta
+    L²κ/8, O(h²)."""
+    from test_regularize import _distorted_curved_mesh, _ellipsoid_distance, _interpolation_error
+
+    axes = np.array([0.8, 0.8, 1.9])
+    rng = np.random.default_rng(3)
+    hs, errors = [], []
+    for level in (2, 3):
+        m, Q = _distorted_curved_mesh(axes, level, rng, amplitude=0.15)
+        R, tri, n = flip_mesh(Q, m.triangles)
+        assert n > 0 and tri.shape == m.triangles.shape
+        SurfaceMesh(R, tri)  # a valid closed oriented 6-node mesh
+        (a0, r0), (a1, r1) = (mesh_quality(Q, np.asarray(m.corners)),
+                              mesh_quality(R, tri[:, :3]))
+        assert a1 >= a0 and r1 < r0, (a0, a1, r0, r1)
+        moved = np.flatnonzero(np.any(R != Q, axis=1))
+        assert set(moved) <= set(np.asarray(tri)[:, 3:].ravel()) and len(moved) <= n
+        errors.append(_ellipsoid_distance(R, axes))
+        assert errors[-1] <= _interpolation_error(Q, m.triangles, axes, rng, samples=50)
+        hs.append(np.sqrt(measures(Q, m.triangles).area / len(m.vertex_indices())))
+    order = np.log(errors[0] / errors[1]) / np.log(hs[0] / hs[1])
+    assert order >= 2.5, (order, errors)
+
+
 # -- runs ------------------------------------------------------------------------------------
 
 
-def _tank_treading(flip_angle, end, relax_time=0.2, time=None, **stop):
+def _tank_treading(flip_angle, end, relax_time=0.2, time=None, operator="fem-p1-lumped",
+                   **stop):
     from vesifem.dynamics.scene import Scene
 
     return Scene.from_dict({
         "shape": {"kind": "prolate", "reduced_volume": 0.635, "level": 2,
                   "relax_time": relax_time, "relax_dt": 0.02},
-        "model": {"operator": "fem-p1-lumped", "wall": False, "ca": 2.0, "regularize": 2.0,
+        "model": {"operator": operator, "wall": False, "ca": 2.0, "regularize": 2.0,
                   "flip_angle": flip_angle, "area_relaxation": 10.0,
                   "volume_constraint": True, "area_correction": True,
                   "volume_correction": True},
@@ -121,30 +161,36 @@ def _tank_treading(flip_angle, end, relax_time=0.2, time=None, **stop):
         "stop": stop}, name="tank")
 
 
-def test_flips_keep_a_tank_treading_mesh_and_resume_bitwise(tmp_path):
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "fem-p2"])
+def test_flips_keep_a_tank_treading_mesh_and_resume_bitwise(tmp_path, operator):
     """162 nodes, v = 0.635, Ca = 2, free space, tank-treading to γ̇t = 6: without flips
     the smallest angle is below 15° (the relaxed 162-node prolate has 11.6°, and 10-12° on
-    the way, measured); with flip_angle = 20 it
-    stays at or above 15° (the issue's bound) at every row and the edge ratio below that of
-    the run without flips (at 162 nodes the prolate's tips and waist differ in edge length:
+    the way, measured; fem-p2, whose 162 nodes are 42 vertices, 14.3°); with flip_angle = 20
+    it stays at or above 15° (the issue's bound) at every row and the edge ratio below that
+    of the run without flips (at 162 nodes the prolate's tips and waist differ in edge length:
     the issue's ratio bound 5 is checked at 642 nodes by the slow test), area and volume are
-    kept, and a run resumed from a checkpoint taken after flips ends bitwise identically."""
+    kept, and a run resumed from a checkpoint taken after flips ends bitwise identically
+    (fem-p2: the flipped edges' nodes moved onto the curved surface are in the checkpoint's
+    points)."""
+    from functools import partial
+
     from vesifem.dynamics.outputs import load_checkpoint, load_triangles
     from vesifem.dynamics.run import run
 
-    res = run(_tank_treading(20.0, 6.0), out=tmp_path / "a", progress=False)
+    _tank = partial(_tank_treading, operator=operator)
+    res = run(_tank(20.0, 6.0), out=tmp_path / "a", progress=False)
     d = res.diagnostics
     assert res.summary["edge_flips"] > 0
     assert d["min_angle_deg"].min() >= 15.0
     assert np.abs(d["area_drift"]).max() < 1e-6 and np.abs(d["volume_drift"]).max() < 1e-6
-    ref = run(_tank_treading(0.0, 6.0), out=None, progress=False).diagnostics
+    ref = run(_tank(0.0, 6.0), out=None, progress=False).diagnostics
     assert ref["min_angle_deg"].min() < 15.0  # the defect the flips cure
     assert d["edge_ratio"].max() < ref["edge_ratio"].max()
     # resume: the run stopped at γ̇t = 3 (after flips), then continued
-    part = run(_tank_treading(20.0, 3.0), out=tmp_path / "b", progress=False)
+    part = run(_tank(20.0, 3.0), out=tmp_path / "b", progress=False)
     assert part.summary["edge_flips"] > 0
     assert load_triangles(tmp_path / "b" / "checkpoint.npz") is not None
-    again = run(_tank_treading(20.0, 6.0), out=tmp_path / "b", resume=True, progress=False)
+    again = run(_tank(20.0, 6.0), out=tmp_path / "b", resume=True, progress=False)
     A = load_checkpoint(tmp_path / "a" / "checkpoint.npz")[0]
     B = load_checkpoint(tmp_path / "b" / "checkpoint.npz")[0]
     assert np.array_equal(A.points, B.points)
@@ -166,12 +212,11 @@ def test_a_mesh_below_the_angle_floor_is_a_fault(tmp_path):
     assert (tmp_path / "checkpoint.npz").exists()
 
 
-@pytest.mark.parametrize("operator", ["loop", "fem-p2"])
-def test_flips_are_refused_where_the_operator_cannot_be_rebuilt(operator):
+def test_flips_are_refused_where_the_operator_cannot_be_rebuilt():
     from vesifem.dynamics.scene import Scene, SceneError
 
     with pytest.raises(SceneError, match="flip_angle"):
-        Scene.from_dict({"model": {"operator": operator, "flip_angle": 20.0}})
+        Scene.from_dict({"model": {"operator": "loop", "flip_angle": 20.0}})
 
 
 def test_a_multistep_history_is_restarted_across_flips():
@@ -244,14 +289,14 @@ def test_a_flipping_run_leaves_the_edges_its_recent_flips_made(tmp_path, monkeyp
 
     run_module = importlib.import_module("vesifem.dynamics.run")
     calls = []
-    real = run_module.delaunay_flips
+    real = run_module.flip_mesh
 
     def spy(P, triangles, frozen):
-        tri, n = real(P, triangles, frozen=frozen)
+        Q, tri, n = real(P, triangles, frozen=frozen)
         calls.append((np.array(triangles), tri, n, np.array(frozen)))
-        return tri, n
+        return Q, tri, n
 
-    monkeypatch.setattr(run_module, "delaunay_flips", spy)
+    monkeypatch.setattr(run_module, "flip_mesh", spy)
     fine = {"dt": 0.02}
     res = run_module.run(_tank_treading(20.0, 1.5, time=fine), out=tmp_path / "a",
                          progress=False)

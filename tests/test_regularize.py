@@ -68,16 +68,82 @@ def test_area_volume_projection(order, rng):
     assert measures(Rv, m.triangles).area != pytest.approx(s0.area, rel=1e-6)
 
 
-def test_p2_regularisation_is_refused():
-    """On 6-node meshes the umbrella smoothing moves vertices at the accuracy of the (coarse)
-    vertex mesh, far above the P2 geometric error (measured: 0.3 % in area after 10 passes on
-    642 nodes, where P2 itself is at 1e-5), so scenes refuse it."""
-    from vesifem.dynamics.scene import Scene, SceneError
+def _distorted_curved_mesh(axes, level, rng, amplitude=0.2):
+    """The 6-node mesh of the ellipsoid ``axes`` with its vertices moved tangentially by
+    ``amplitude`` times the mesh size (random, then put back on the ellipsoid) and its edge
+    nodes on the ellipsoid at the points nearest their edges' midpoints: a curved mesh of the
+    exact surface with poor triangles. Returns (mesh, points)."""
+    from vesifem.geometry.mesh import edge_node_parents
 
-    with pytest.raises(SceneError, match="regularize"):
-        Scene.from_dict({"model": {"operator": "fem-p2", "regularize": 1.0}})
+    m = ellipsoid_meshes(axes, level, 2)
+    P = np.asarray(m.points)
+    v = m.vertex_indices()
+    h = np.sqrt(measures(P, m.triangles).area / len(v))
+    n = vertex_normals(P, np.asarray(m.triangles), m.n_points)
+    d = np.zeros_like(P)
+    d[v] = amplitude * h * rng.normal(size=(len(v), 3))
+    d -= np.einsum("ij,ij->i", d, n)[:, None] * n
+    Q = project_to_ellipsoid(P + d, axes)
+    e, i, j = edge_node_parents(m.triangles)
+    Q[e] = project_to_ellipsoid(0.5 * (Q[i] + Q[j]), axes)
+    return m, Q
 
 
+def _ellipsoid_distance(X, axes):
+    """Largest |r - 1| of the points X (K, 3), r the ellipsoidal radius |X / axes|."""
+    return float(np.abs(np.sqrt(((X / axes) ** 2).sum(axis=1)) - 1.0).max())
+
+
+def _interpolation_error(points, triangles, axes, rng, samples=10):
+    """Largest ellipsoidal distance of the curved surface at random points of each triangle:
+    the surface's own interpolation error of the ellipsoid."""
+    from vesifem.geometry.reference import lagrange_basis
+
+    tri = np.asarray(triangles)
+    rs = rng.random((len(tri) * samples, 2))
+    out = rs.sum(axis=1) > 1
+    rs[out] = 1.0 - rs[out]
+    N, _ = lagrange_basis(2, rs)
+    x = np.einsum("kn,knd->kd", N, points[np.repeat(tri, samples, axis=0)])
+    return _ellipsoid_distance(x, axes)
+
+
+@pytest.mark.parametrize("axes", [(1.5, 0.45, 1.5), (0.8, 0.8, 1.9)], ids=["oblate", "prolate"])
+def test_curved_smoothing_moves_the_nodes_along_the_curved_surface(axes):
+    """On 6-node meshes the smoothing puts the moved nodes back on the curved surface, so
+    after a fixed number of passes (10 at β = 0.5, from a mesh distorted by 0.2 h) the
+    nodes are off the exact ellipsoid by an error of the order of the P2 interpolation,
+    O(h³): fitted order over 642 and 2562 nodes >= 2.5, and at 2562 nodes at most one
+    interpolation error of the distorted surface per pass (each pass samples the surface it
+    starts from). Measured: orders 3.7 (oblate) and 2.7 (prolate), 4.2e-4 and 1.8e-4 at
+    2562 nodes; before (the vertices moved at the vertex mesh's accuracy, the scenes
+    refused it) orders 1.3 and 1.7, 2.4e-2 and 9.0e-3."""
+    axes = np.asarray(axes)
+    rng = np.random.default_rng(1)
+    hs, errors = [], []
+    for level in (2, 3):
+        m, Q = _distorted_curved_mesh(axes, level, rng)
+        R = Q
+        for _ in range(10):
+            R = tangential_smoothing(m, R, 0.5)
+        hs.append(np.sqrt(measures(Q, m.triangles).area / len(m.vertex_indices())))
+        errors.append(_ellipsoid_distance(R, axes))
+        q0, q1 = mesh_quality(Q, np.asarray(m.corners)), mesh_quality(R, np.asarray(m.corners))
+        assert q1[0] > q0[0] + 5 and q1[1] < q0[1], (q0, q1)
+    order = np.log(errors[0] / errors[1]) / np.log(hs[0] / hs[1])
+    assert order >= 2.5, (order, errors)
+    assert errors[1] <= 10 * _interpolation_error(Q, m.triangles, axes, rng), errors
+
+
+def test_curved_smoothing_is_continuous_at_no_move():
+    """A pass with β → 0 moves no node (in particular no edge node jumps): the smoothing is
+    an O(β) change of a step's result. (An edge-node placement that was not was an O(1)
+    error of every step, and the adaptive steps of a fem-p2 run collapsed to dt_min.)"""
+    axes = np.array([0.8, 0.8, 1.9])
+    m, Q = _distorted_curved_mesh(axes, 2, np.random.default_rng(2))
+    h = np.sqrt(measures(Q, m.triangles).area / len(m.vertex_indices()))
+    moves = [np.abs(tangential_smoothing(m, Q, b) - Q).max() for b in (1e-4, 1e-6)]
+    assert moves[1] < 1e-5 * h and moves[1] < 0.02 * moves[0], moves
 @pytest.mark.parametrize("name", ["fem-p1-lumped", "loop"])
 def test_conserved_measures_are_the_triangles_and_their_exact_gradients(name):
     """The area and volume that a run conserves (one definition for the solve, the

@@ -142,12 +142,13 @@ def test_loop_and_dolfinx_transition_times_agree(tmp_path):
 
 
 def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
-                   regularize=2.0, smoothing_passes=0):
+                   regularize=2.0, smoothing_passes=0, operator="fem-p1-lumped"):
     """The prolate v = 0.635 tank-treading scene (``dt_max`` 0.25, lowered to the
     smoothing's limit 0.5/regularize; benchmarks/bench_mesh_quality.py runs the same)."""
     return scene(shape={"kind": "prolate", "level": level, "relax_time": 0.2,
                         "relax_dt": 0.02, "smoothing_passes": smoothing_passes},
-                 model={"wall": wall, "height": 1.1, "ca": ca, "flip_angle": flip_angle,
+                 model={"operator": operator, "wall": wall, "height": 1.1, "ca": ca,
+                        "flip_angle": flip_angle,
                         "volume_constraint": True, "regularize": regularize,
                         "length_equalisation": length_equalisation},
                  time={"integrator": "semi-implicit-2", "adaptive": True, "tol": 1e-3,
@@ -155,9 +156,10 @@ def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
                  output={"every": 0.5, "checkpoint_every": 2.0})
 
 
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "fem-p2"])
 @pytest.mark.parametrize("wall", [True, False], ids=["wall", "free"])
 @pytest.mark.parametrize("ca", [0.7, 2.0, 10.0])
-def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
+def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall, operator):
     """Mesh quality over γ̇t = 40 of tank-treading (v = 0.635 prolate, 642 nodes,
     fem-p1-lumped, the initial mesh smoothed on the exact spheroid by smoothing_passes = 200,
     flip_angle = 20, the two-sided length-equalising spring length_equalisation = 0.7,
@@ -176,7 +178,7 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     from vesifem.dynamics.prepare import initial_mesh
 
     sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0,
-                        smoothing_passes=200)
+                        smoothing_passes=200, operator=operator)
     m0 = initial_mesh(sc)
     angle0, ratio0 = mesh_quality(np.asarray(m0.points), np.asarray(m0.corners))
     assert angle0 >= 15.0 and ratio0 <= 5.0, (angle0, ratio0)
@@ -188,7 +190,8 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall):
     assert np.abs(d["reduced_volume"] - d["reduced_volume"][0]).max() < 1e-3
 
 
-def test_flips_change_the_shape_less_than_the_discretisation_error(tmp_path):
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "fem-p2"])
+def test_flips_change_the_shape_less_than_the_discretisation_error(tmp_path, operator):
     """Free space, Ca = 2, γ̇t = 10 of tank-treading: β and θ with and without flips at 642
     nodes differ by less than the 642-node discretisation error, estimated from the 162- and
     642-node runs as |x_162 - x_642| / 3 (second order in h); so do flips together with the
@@ -201,7 +204,8 @@ def test_flips_change_the_shape_less_than_the_discretisation_error(tmp_path):
                                           ("flipped", 3, 20.0, 0.0, 2.0),
                                           ("equalised", 3, 20.0, 0.7, 3.0)):
         d = run(_tank_treading(level, 2.0, False, flips, 10.0, length_equalisation=eps,
-                               regularize=rate), out=tmp_path / name, progress=False).diagnostics
+                               regularize=rate, operator=operator),
+                out=tmp_path / name, progress=False).diagnostics
         late = d["t"] >= 8.0
         out[name] = (d["beta"][late].mean(), d["theta"][late].mean())
     for k in range(2):

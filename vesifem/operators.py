@@ -263,19 +263,16 @@ class OperatorTraits:
 
     Attributes:
         mesh_order: 1 (3-node triangles) or 2 (6-node curved triangles).
-        vertex_smoothing: whether tangential umbrella smoothing of the vertices keeps the
-            operator's geometric accuracy (not for 6-node meshes: the vertices move at the
-            accuracy of the coarse vertex mesh, measured 0.3 % in area, where P2 is at 1e-5).
         edge_flips: whether the operator can be rebuilt on the same nodes with flipped edges
-            (:mod:`vesifem.geometry.flips`): the flat P1 meshes; not 6-node meshes (a flip
-            would need new edge nodes) nor Loop: a flip on a regular control mesh makes two
-            valence-5 and two valence-7 vertices that share a triangle, which the patch
-            evaluation refuses (tried with refitted control points: the demo at 642 control
-            points stopped at γ̇t 4.75, after 298 flips, on that check).
+            (:mod:`vesifem.geometry.flips`): the finite-element meshes (on 6-node meshes the
+            flipped edge's node moves onto the curved surface); not Loop: a flip on a regular
+            control mesh makes two valence-5 and two valence-7 vertices that share a
+            triangle, which the patch evaluation refuses (tried with refitted control points:
+            the demo at 642 control points stopped at γ̇t 4.75, after 298 flips, on that
+            check).
     """
 
     mesh_order: int = 1
-    vertex_smoothing: bool = True
     edge_flips: bool = False
 
 
@@ -283,7 +280,7 @@ _TRAITS: dict[str, OperatorTraits] = {
     "loop": OperatorTraits(),
     "fem-p1": OperatorTraits(edge_flips=True),
     "fem-p1-lumped": OperatorTraits(edge_flips=True),
-    "fem-p2": OperatorTraits(mesh_order=2, vertex_smoothing=False),
+    "fem-p2": OperatorTraits(mesh_order=2, edge_flips=True),
 }
 
 

@@ -24,9 +24,11 @@
   D⁻¹L_w in [-2, 2] (Gershgorin), so with the umbrella's bound β ≤ 1/2 in scenes the
   smoothing modes (eigenvalues ≥ 0) are damped as by the umbrella, and the growing ones
   (< 0, which exist only for ρ > 0) are compressed edges being lengthened, each until its
-  weight changes sign at ℓ = εL0 (the energy is bounded below). Flat meshes only in scenes:
-  on 6-node meshes the vertices move at the accuracy of the vertex mesh, which would spoil the
-  P2 geometry (measured), so scenes refuse it for fem-p2.
+  weight changes sign at ℓ = εL0 (the energy is bounded below). On 6-node meshes the moved
+  vertices and their edge nodes are put back on the curved surface of the unmoved nodes
+  (:func:`~vesifem.geometry.curved.closest_points`): moved at the accuracy of the vertex mesh
+  alone they spoiled the P2 geometry (measured: 0.3 % in area after ten passes on 642 nodes,
+  where P2 itself is at 1e-5).
 * :func:`restore_area_volume` restores the total area and/or the enclosed volume exactly (to
   1e-12): the smallest displacement of the points onto {A = A0, V = V0}, by Newton steps
   along the area and volume gradients, for the area and volume that the operator conserves
@@ -44,6 +46,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vesifem.geometry.curved import closest_points, edge_candidates, vertex_stars
 from vesifem.geometry.measures import area_volume_with_gradients, scatter_add
 from vesifem.geometry.mesh import SurfaceMesh, edge_node_parents
 
@@ -98,9 +101,9 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     equalisation), plus the second-order normal correction (a_i·n_i)(β|t_i|/ℓ_i)² n_i that
     keeps it on a surface of mean curvature H ≈ -2 a_i·n_i/ℓ_i² (a_i the unweighted umbrella
     vector, ℓ_i² the mean squared length of its edges): a move of length s along a surface
-    drops by H s²/2. Edge nodes of 6-node triangles follow the midpoint of their edge, keep
-    their normal offset from it (the curvature of the element) and lose the fraction β of
-    their tangential offset.
+    drops by H s²/2. On 6-node triangles the vertices then go to the nearest point of the
+    curved surface, and each edge node to the surface point nearest its edge's new midpoint
+    plus the fraction 1 - β of its tangential offset (:func:`_onto_curved_surface`).
 
     Args:
         mesh: topology (the operator's mesh; for Loop the control mesh).
@@ -143,14 +146,38 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     drop = an * (beta * beta) * (t**2).sum(axis=1) / ell2
     Y = X + beta * t + drop[:, None] * nv
     if mesh.order == 2:
-        m, i, j = edge_node_parents(mesh.triangles)
-        nm = nv[i] + nv[j]
-        nm /= np.linalg.norm(nm, axis=1)[:, None]
-        o = X[m] - 0.5 * (X[i] + X[j])
-        on = np.einsum("ij,ij->i", o, nm)
-        Y[m] = (0.5 * (Y[i] + Y[j]) + on[:, None] * nm
-                + (1.0 - beta) * (o - on[:, None] * nm))
+        Y = _onto_curved_surface(mesh, X, Y, nv, beta)
     return Y
+
+
+def _onto_curved_surface(mesh: SurfaceMesh, X: np.ndarray, Y: np.ndarray, nv: np.ndarray,
+                         beta: float) -> np.ndarray:
+    """The moved vertices of a 6-node mesh and its edge nodes, placed on the curved surface
+    of the unmoved nodes X (:func:`~vesifem.geometry.curved.closest_points`).
+
+    Each vertex goes to the closest point of its move Y (N, 3) among the triangles around it;
+    each edge node, moved with its edge's midpoint and by -β times its tangential offset from
+    that midpoint (nv (N, 3): the vertex normals), to the closest point of that among the
+    triangles around either vertex. The surface then changes by its own interpolation error
+    where the nodes move, O(h³), and not where they do not: β → 0 leaves every node where it
+    is (a jump of the edge nodes at β = 0 would be an error of the step that no step size
+    reduces: the adaptive steps collapsed).
+    """
+    tri = np.asarray(mesh.triangles)
+    stars = vertex_stars(mesh.corners, mesh.n_points)
+    Z = np.array(Y, dtype=np.float64)
+    v = mesh.vertex_indices()
+    Z[v] = closest_points(X, tri, Y[v], stars[v])
+    m, i, j = edge_node_parents(tri)
+    m, first = np.unique(m, return_index=True)  # a shared edge appears once per triangle
+    i, j = i[first], j[first]
+    nm = nv[i] + nv[j]
+    nm /= np.linalg.norm(nm, axis=1)[:, None]
+    o = X[m] - 0.5 * (X[i] + X[j])
+    ot = o - np.einsum("ij,ij->i", o, nm)[:, None] * nm
+    target = X[m] + 0.5 * (Z[i] + Z[j] - X[i] - X[j]) - beta * ot
+    Z[m] = closest_points(X, tri, target, edge_candidates(stars, i, j))
+    return Z
 
 
 def smooth_surface_points(op, X: np.ndarray, beta: float, length_equalisation: float = 0.0,

@@ -75,7 +75,7 @@ from vesifem.dynamics.scene import Scene, SceneError
 from vesifem.dynamics.state import VesicleState
 from vesifem.dynamics.stepper import Attempt, Corrections, StepControl, Stepper, advance_adaptive
 from vesifem.geometry import measures
-from vesifem.geometry.flips import delaunay_flips, new_edges
+from vesifem.geometry.flips import flip_mesh, new_edges
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.io.tables import read_csv
 from vesifem.operators import SurfaceOperator, make_operator
@@ -397,7 +397,7 @@ class _Run:
         if not below or t_rep < self.history.flipped_at + FLIP_INTERVAL * (1 - 1e-12):
             return
         t0 = time.perf_counter()
-        tri, n = delaunay_flips(P, self.mesh.triangles, frozen=self.frozen_edges)
+        P, tri, n = flip_mesh(P, self.mesh.triangles, frozen=self.frozen_edges)
         if n:
             self.flips += n
             self.history = replace(self.history, flipped_at=t_rep)
@@ -410,8 +410,8 @@ class _Run:
             lagged.forget_geometry()  # built on the old connectivity: not rebuildable
             c = self.stepper.corrections
             if c.area0 is not None or c.volume0 is not None:
-                self.state = self.state.replace(
-                    points=project_area_volume(P, tri, c.area0, c.volume0))
+                P = project_area_volume(P, tri, c.area0, c.volume0)
+            self.state = self.state.replace(points=P)  # curved meshes moved edge nodes
             before = self.mesh.topology.edges
             self.rebuild(tri, self.state)
             self.frozen_edges = np.unique(np.concatenate(

@@ -35,7 +35,7 @@ Example (demos/scenes/wall_shear.toml)::
                              # part of the tangential velocity the points do not follow
                              # (0 = Lagrangian; P1 and Loop only; VesicleModel.node_velocity)
     flip_angle = 20.0        # after an accepted step whose smallest triangle angle (degrees)
-                             # is below this, flip the non-Delaunay edges (P1 operators;
+                             # is below this, flip the non-Delaunay edges (the FE operators;
                              # vesifem.geometry.flips), 0 = off
 
     [time]
@@ -321,12 +321,8 @@ class Scene:
             raise SceneError("[model] flip_angle must lie in [0, 60) degrees (0 = off)")
         if m.flip_angle > 0 and not operator_traits(m.operator).edge_flips:
             raise SceneError(f"[model] flip_angle > 0 (edge flips) is not available for "
-                             f"{m.operator}: only the flat P1 operators (fem-p1, "
-                             "fem-p1-lumped) are rebuilt on flipped meshes")
-        if m.regularize > 0 and not operator_traits(m.operator).vertex_smoothing:
-            raise SceneError(f"[model] regularize > 0 is not available for {m.operator}: the "
-                             "umbrella smoothing of the vertices is only as accurate as the "
-                             "vertex mesh and would spoil the curved geometry")
+                             f"{m.operator}: only the finite-element operators (fem-p1, "
+                             "fem-p1-lumped, fem-p2) are rebuilt on flipped meshes")
         biggest = max(t.dt, t.dt_max) if t.adaptive else t.dt
         for what, dt in (("[time] dt" + (" / dt_max" if t.adaptive else ""), biggest),
                          ("[shape] relax_dt", self.relax_dt_reported)):

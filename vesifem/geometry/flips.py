@@ -21,11 +21,19 @@ A flip of edge (a, b), triangles (a, b, c) and (b, a, d) counter-clockwise from 
 
 Flips are repeated over the edges of the flipped triangles until none applies (the angle sum
 of a flipped pair drops below π, which bounds the number of flips on each sweep).
+
+On a mesh of 6-node (curved) triangles the flips are decided on the corner triangles, and each
+flipped edge's node becomes the new edge's (the node count stays), moved to the point of the
+curved surface nearest the new edge's midpoint (:func:`curved_after_flips`): the surface then
+changes by its own interpolation error, O(h³), inside the flipped pair only.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from vesifem.geometry.curved import closest_points, ring_candidates, vertex_stars
+from vesifem.geometry.mesh import EDGE_NODE_VERTICES
 
 
 def _angle(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> float:
@@ -128,3 +136,76 @@ def new_edges(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     old = set(map(tuple, np.asarray(before).tolist()))
     made = [e for e in map(tuple, np.asarray(after).tolist()) if e not in old]
     return np.array(made, dtype=np.int64).reshape(-1, 2)
+
+
+def _edge_keys(corners: np.ndarray) -> np.ndarray:
+    """(T, 3, 2) sorted vertex pairs of each triangle's edges, in EDGE_NODE_VERTICES order."""
+    c = np.asarray(corners, dtype=np.int64)
+    return np.sort(np.stack([np.stack([c[:, a], c[:, b]], axis=1)
+                             for a, b in EDGE_NODE_VERTICES], axis=1), axis=2)
+
+
+def curved_after_flips(points: np.ndarray, triangles: np.ndarray,
+                       corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 6-node mesh of flipped corner triangles (module docstring).
+
+    An edge that both meshes have keeps its node; each edge that the flips made takes the
+    node of an edge that they removed (there are as many), placed on the old curved surface
+    at the point nearest the midpoint of the new edge's vertices
+    (:func:`~vesifem.geometry.curved.closest_points` among the old triangles within two
+    rings of them: a cascade of flips can make an edge whose ends shared no old triangle).
+
+    Args:
+        points: (N, 3) node coordinates (vertices and edge nodes).
+        triangles: (T, 6) the curved triangles before the flips (gmsh order).
+        corners: (T, 3) the corner triangles after them (:func:`delaunay_flips`).
+
+    Returns:
+        (the (N, 3) points with the moved edge nodes, the (T, 6) triangles after the flips).
+    """
+    P = np.array(points, dtype=np.float64, copy=True)
+    tri = np.asarray(triangles, dtype=np.int64)
+    if tri.ndim != 2 or tri.shape[1] != 6:
+        raise ValueError(f"curved flips need (T, 6) triangles, got shape {tri.shape}")
+    node_of = {(int(i), int(j)): int(m) for (i, j), m in
+               zip(_edge_keys(tri[:, :3]).reshape(-1, 2), tri[:, 3:].reshape(-1))}
+    keys = _edge_keys(corners).reshape(-1, 2)
+    made = sorted({(int(i), int(j)) for i, j in keys} - set(node_of))
+    kept = {node_of[(int(i), int(j))] for i, j in keys if (int(i), int(j)) in node_of}
+    freed = sorted(set(node_of.values()) - kept)
+    if len(made) != len(freed):
+        raise ValueError(f"the flipped corners make {len(made)} edges where {len(freed)} "
+                         "were removed: not a flip of the same mesh")
+    if made:
+        e = np.array(made, dtype=np.int64)
+        stars = vertex_stars(tri[:, :3], P.shape[0])
+        P[freed] = closest_points(P, tri, 0.5 * (P[e[:, 0]] + P[e[:, 1]]),
+                                  ring_candidates(tri[:, :3], stars, e[:, 0], e[:, 1]))
+        node_of.update(zip(made, freed))
+    mids = np.array([node_of[(int(i), int(j))] for i, j in keys],
+                    dtype=np.int64).reshape(-1, 3)
+    return P, np.concatenate([np.asarray(corners, dtype=np.int64), mids], axis=1)
+
+
+def flip_mesh(points: np.ndarray, triangles: np.ndarray,
+              frozen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`delaunay_flips` of a flat (T, 3) or curved (T, 6) mesh's corner triangles.
+
+    Args:
+        points: (N, 3) node coordinates.
+        triangles: (T, 3) or (T, 6) triangles.
+        frozen: edges not to flip (:func:`delaunay_flips`).
+
+    Returns:
+        (points, triangles, the number of flips): the points change only on a curved mesh,
+        where the new edges' nodes move onto the surface (:func:`curved_after_flips`).
+    """
+    tri = np.asarray(triangles, dtype=np.int64)
+    P = np.asarray(points, dtype=np.float64)
+    corners, n = delaunay_flips(P, tri[:, :3], frozen=frozen)
+    if tri.shape[1] == 3:
+        return P, corners, n
+    if n == 0:
+        return P, tri, 0
+    P, tri6 = curved_after_flips(P, tri, corners)
+    return P, tri6, n
