@@ -547,3 +547,31 @@ def test_lift_readings_recover_a_known_power_law():
     assert math.isnan(lift_at(h, u, 10.0))
     assert decay_exponent(h, u, 1.8) == pytest.approx(-2.0, abs=1e-9)
     assert math.isnan(decay_exponent(h[:3], u[:3], 1.0))
+
+
+def test_collect_puts_every_analysed_threshold_beside_the_paper(tmp_path):
+    """`vesifem collect` reads each ca_c.csv below a directory into one table with its
+    source and the relative deviation from the paper's value where the paper has one
+    (v = 0.635 near the wall: 0.52; v = 0.70: none); a directory without any is refused
+    with one line and exit 2."""
+    from vesifem.cli.main import main
+    from vesifem.io.tables import read_csv, write_csv
+
+    row = {"v": 0.635, "wall": True, "group": "g", "nodes": 642, "dt_or_tol": 0.001,
+           "horizon": 40.0, "ca_c": 0.546, "ca_c_low": 0.52, "ca_c_high": 0.572,
+           "method": "fit"}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b" / "tol").mkdir(parents=True)
+    write_csv(tmp_path / "a" / "ca_c.csv", [row, dict(row, v=0.7, ca_c=0.15)])
+    write_csv(tmp_path / "b" / "tol" / "ca_c.csv",
+              [dict(row, nodes=2562, dt_or_tol=0.00025, ca_c=0.494)])
+    assert main(["collect", str(tmp_path)]) == 0
+    got = read_csv(tmp_path / "ca_c_all.csv")
+    assert [(r["v"], r["nodes"], r["source"]) for r in got] == [
+        ("0.635", "642", "a"), ("0.635", "2562", "b/tol"), ("0.7", "642", "a")]
+    assert float(got[0]["paper"]) == 0.52
+    assert float(got[0]["deviation"]) == pytest.approx(0.05)
+    assert float(got[0]["deviation_low"]) == pytest.approx(0.0, abs=1e-12)
+    assert float(got[1]["deviation"]) == pytest.approx(-0.05)
+    assert math.isnan(float(got[2]["paper"])) and math.isnan(float(got[2]["deviation"]))
+    assert main(["collect", str(tmp_path / "a" / "none")]) == 2

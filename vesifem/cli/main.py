@@ -1,6 +1,6 @@
 """Command line: ``vesifem run SCENE.toml [--out DIR] [--end T]``, ``vesifem run --resume DIR
 [--end T]``, ``vesifem plot DIR``, ``vesifem demo``, ``vesifem sweep SWEEP.toml --out DIR
-[--scheduler ADDRESS]``, ``vesifem analyze DIR``.
+[--scheduler ADDRESS]``, ``vesifem analyze DIR``, ``vesifem collect DIR``.
 
 Exit codes: 0 completed; 1 a fault stopped the run (its reason in summary.json, the last
 checkpoint kept; also SIGINT/SIGTERM, status "interrupted"); 2 bad input, refused with one
@@ -169,6 +169,17 @@ def _analyze(args) -> int:
     return 0
 
 
+def _collect(args) -> int:
+    from vesifem.sweep.analysis import AnalysisError, collect
+
+    try:
+        print(collect(Path(args.dir), Path(args.out) if args.out else None))
+    except AnalysisError as exc:
+        print(f"vesifem: cannot collect {args.dir}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="vesifem", description="3D vesicles in Stokes flow")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -207,6 +218,10 @@ def main(argv=None) -> int:
                     "several)")
     an.add_argument("--pool", action="store_true", help="fit the same grid point of several "
                     "directories together (one sweep run in parts)")
+    co = sub.add_parser("collect", help="every analysed threshold (ca_c.csv) below a "
+                        "directory in one table, beside the paper's values")
+    co.add_argument("dir", help="directory of analyses (e.g. results/paper)")
+    co.add_argument("--out", help="table to write (default DIR/ca_c_all.csv)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -220,6 +235,8 @@ def main(argv=None) -> int:
         return _sweep(args)
     if args.cmd == "analyze":
         return _analyze(args)
+    if args.cmd == "collect":
+        return _collect(args)
     args.scene, args.resume, args.end = str(DEFAULT_DEMO), None, None
     return _run(args)
 

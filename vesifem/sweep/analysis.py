@@ -534,3 +534,56 @@ def analyze(sweep_dirs, out: Path | None = None, pool: bool = False) -> list[Pat
     written.append(out / "comparison.md")
     written += _plots(rows, table, fits, out)
     return [p for p in written if p.exists()]
+
+
+#: the columns of :func:`collect_thresholds`' table, in order
+COLLECTED = ("v", "wall", "nodes", "dt_or_tol", "horizon", "method", "ca_c", "ca_c_low",
+             "ca_c_high", "paper", "deviation", "deviation_low", "deviation_high", "source",
+             "group")
+
+
+def collect_thresholds(root: Path) -> list[dict]:
+    """Every threshold that the analyses under ``root`` found, in one table.
+
+    Reads each ``ca_c.csv`` below ``root`` (:func:`analyze`'s, one per analysed sweep or
+    pooled set) and returns its rows with ``source`` (the table's directory relative to
+    ``root``) and, where the paper gives a value for (v, wall) (:data:`PAPER_CA_C`), that
+    value and the relative deviations of the estimate and of its interval's ends from it.
+    Sorted by v, wall, nodes, tolerance and source, so that the mesh and step checks of one
+    threshold stand together.
+
+    Raises:
+        AnalysisError: no ca_c.csv below ``root``.
+    """
+    root = Path(root)
+    tables = sorted(root.rglob("ca_c.csv"))
+    if not tables:
+        raise AnalysisError(f"no ca_c.csv below {root} (analyze the sweeps first)")
+    rows = []
+    for path in tables:
+        source = str(path.parent.relative_to(root)) or "."
+        for r in read_csv(path):
+            v, wall = _num(r["v"]), str(r["wall"]).strip().lower() == "true"
+            paper = PAPER_CA_C.get((round(v, 6), wall), math.nan)
+            rows.append({"v": v, "wall": wall, "nodes": int(_num(r["nodes"])),
+                         "dt_or_tol": _num(r["dt_or_tol"]), "horizon": _num(r["horizon"]),
+                         "method": r["method"], "ca_c": _num(r["ca_c"]),
+                         "ca_c_low": _num(r["ca_c_low"]), "ca_c_high": _num(r["ca_c_high"]),
+                         "paper": paper,
+                         "deviation": _num(r["ca_c"]) / paper - 1.0,
+                         "deviation_low": _num(r["ca_c_low"]) / paper - 1.0,
+                         "deviation_high": _num(r["ca_c_high"]) / paper - 1.0,
+                         "source": source, "group": r.get("group", "")})
+    rows.sort(key=lambda r: (r["v"], r["wall"], r["nodes"], -r["dt_or_tol"], r["source"],
+                             r["method"]))
+    return rows
+
+
+def collect(root: Path, out: Path | None = None) -> Path:
+    """Write :func:`collect_thresholds`' table (default ``ROOT/ca_c_all.csv``)."""
+    from vesifem.io.tables import write_csv
+
+    rows = collect_thresholds(root)
+    out = Path(out) if out is not None else Path(root) / "ca_c_all.csv"
+    write_csv(out, [{k: r[k] for k in COLLECTED} for r in rows])
+    return out
