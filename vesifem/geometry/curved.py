@@ -18,7 +18,9 @@ import numpy as np
 from vesifem.geometry.reference import lagrange_basis
 
 #: Gauss-Newton iterations of :func:`closest_points`: the initial guess (the projection onto
-#: the flat corner triangle) is O(h²κ) away, and each iteration squares the relative error.
+#: the flat corner triangle) is O(h²κ) away; Gauss-Newton converges quadratically for a point
+#: on the surface and linearly, at a rate of the order of its distance times the curvature,
+#: for one off it (a surface point comes back to 1e-12: tests/test_curved.py).
 NEWTON_ITERATIONS = 6
 
 
