@@ -102,8 +102,9 @@ def tangential_smoothing(mesh: SurfaceMesh, X: np.ndarray, beta: float,
     keeps it on a surface of mean curvature H ≈ -2 a_i·n_i/ℓ_i² (a_i the unweighted umbrella
     vector, ℓ_i² the mean squared length of its edges): a move of length s along a surface
     drops by H s²/2. On 6-node triangles the vertices then go to the nearest point of the
-    curved surface, and each edge node to the surface point nearest its edge's new midpoint
-    plus the fraction 1 - β of its tangential offset (:func:`_onto_curved_surface`).
+    curved surface, and each edge node, moved with its edge's midpoint and by -β times its
+    tangential offset from it (its normal offset kept), to the surface point nearest that
+    (:func:`_onto_curved_surface`).
 
     Args:
         mesh: topology (the operator's mesh; for Loop the control mesh).
