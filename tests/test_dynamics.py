@@ -614,3 +614,51 @@ def test_the_min_angle_floor_holds_for_the_loop_control_net():
         else:
             monitor.accept(S, 1.0, 0.0)  # the limit vertices alone pass
     assert make_operator("fem-p1-lumped", m).control_net(S) is None
+
+
+def test_extrapolate_is_exact_for_quadratics_and_refuses_another_system():
+    """The warm start's Lagrange extrapolation reproduces a quadratic in t from three
+    solutions at uneven times (as adaptive steps leave them), a line from two, a constant
+    from one; vectors of another length (a changed system) give None."""
+    from vesifem.dynamics.state import extrapolate
+
+    c = np.random.default_rng(0).normal(size=(3, 5))
+    z = lambda t: c[0] + c[1] * t + c[2] * t * t  # noqa: E731
+    ts = (0.31, 0.2, 0.05)  # newest first
+    hist = tuple((t, z(t)) for t in ts)
+    assert np.allclose(extrapolate(hist, 0.47, 5), z(0.47), rtol=0, atol=1e-12)
+    line = lambda t: c[0] + c[1] * t  # noqa: E731
+    assert np.allclose(extrapolate(tuple((t, line(t)) for t in ts[:2]), 0.5, 5), line(0.5),
+                       rtol=0, atol=1e-12)
+    assert np.array_equal(extrapolate(hist[:1], 9.0, 5), z(0.31))
+    assert extrapolate(hist, 0.47, 6) is None
+    assert extrapolate((), 0.47, 5) is None
+
+
+def test_the_warm_start_saves_saddle_iterations_and_keeps_the_solution(oblate_model):
+    """semi-implicit-2 at a fixed step (162 nodes, Ca = 1 free shear, 40 steps of dt = 0.02):
+    starting each saddle GMRES from the extrapolated earlier solutions takes fewer iterations
+    in all than starting it from the preconditioned right-hand side (measured 181 against
+    232: the cold start's count grows as the lagged factorisation ages, the warm start's
+    stays at 2-5), and both runs end within 1 % of the time discretisation's own error (the
+    sum of the steps' local error estimates, 6.6e-3) of a run solved to 1e-11 (measured:
+    7e-8 and 8e-8)."""
+    op, P = oblate_model
+    ends, its, errs = [], [], []
+    for warm, rtol in ((True, GMRES_RTOL), (False, GMRES_RTOL), (False, 1e-11)):
+        model = VesicleModel(op, shear_rate=1.0, area_relaxation=10.0, volume_constraint=True,
+                             gmres_rtol=rtol)
+        state = VesicleState(P, np.zeros(op.tension_nodes.size))
+        total, err = 0, 0.0
+        for _ in range(40):
+            if not warm:
+                state = state.replace(solutions=())
+            state, info = step(model, state, 0.02, "semi-implicit-2")
+            total += info.gmres_iterations
+            err += 0.0 if np.isnan(info.error_estimate) else info.error_estimate
+        ends.append(np.asarray(state.points))
+        its.append(total)
+        errs.append(err)
+    assert its[0] < its[1], its
+    for end in ends[:2]:
+        assert np.abs(end - ends[2]).max() < 0.01 * errs[2]

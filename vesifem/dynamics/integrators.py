@@ -46,7 +46,7 @@ from dataclasses import field as dc_field
 import numpy as np
 
 from vesifem.dynamics.model import SolverError, VelocityField, VesicleModel
-from vesifem.dynamics.state import VesicleState
+from vesifem.dynamics.state import VesicleState, extrapolate
 
 
 @dataclass
@@ -184,13 +184,34 @@ class Trapezoidal(Integrator):
                                                         timings=_sum_timings(*fields))
 
 
+#: how many earlier saddle solutions a semi-implicit state keeps for the warm start (the
+#: quadratic extrapolation; measured, :meth:`VesicleModel.solve_semi_implicit`)
+WARM_START_SOLUTIONS = 3
+
+
+def _guess(state: VesicleState, t: float) -> np.ndarray | None:
+    """The warm start of a saddle solve for a step ending at t (None: none known)."""
+    if not state.solutions:
+        return None
+    return extrapolate(state.solutions, t, state.solutions[0][1].size)
+
+
+def _solutions(state: VesicleState, t: float, f: VelocityField) -> tuple:
+    """The state's saddle solutions with the step's (ending at t) in front."""
+    if f.solution is None:
+        return ()
+    return ((t, f.solution),) + state.solutions[:WARM_START_SOLUTIONS - 1]
+
+
 class SemiImplicit(Integrator):
     name, order = "semi-implicit", 1
     uses_saddle_lu = True
 
     def step(self, model, state, dt, options):
-        f0 = model.solve_semi_implicit(state.points, dt, state.tension)
+        f0 = model.solve_semi_implicit(state.points, dt, state.tension,
+                                       guess=_guess(state, state.t + dt))
         new = _advance(state, state.points + dt * f0.advection, f0.tension, dt)
+        new = new.replace(solutions=_solutions(state, state.t + dt, f0))
         return new, StepInfo(f0, f0.gmres_iterations, f0.gmres_residual, timings=f0.timings)
 
 
@@ -248,7 +269,8 @@ class SBDF2(Integrator):
         a = (1.0 + w) / (1.0 + 2.0 * w)
         Xs = (1.0 + w) * X0 - w * np.asarray(X1)
         Y = a * ((1.0 + w) * X0 - (w * w / (1.0 + w)) * np.asarray(X1))
-        f = model.solve_semi_implicit(Xs, dt, state.tension, weight=a, displacement=Y - Xs)
+        f = model.solve_semi_implicit(Xs, dt, state.tension, weight=a, displacement=Y - Xs,
+                                      guess=_guess(state, state.t + dt))
         X = Y + (a * dt) * f.advection
         info = StepInfo(f, f.gmres_iterations, f.gmres_residual, timings=f.timings)
         if len(state.past) >= 2:
@@ -259,7 +281,8 @@ class SBDF2(Integrator):
                        for k, (tk, Xk) in enumerate(zip(ts, (X2, X1, X0))))
             info.error_estimate = _MILNE * float(np.abs(X - pred).max())
         past = ((state.t, X0),) + state.past[:1]
-        return VesicleState(X, f.tension, state.t + dt, state.step + 1, past), info
+        return VesicleState(X, f.tension, state.t + dt, state.step + 1, past,
+                            _solutions(state, state.t + dt, f)), info
 
 
 def restart_history(state: VesicleState) -> VesicleState:
@@ -279,8 +302,9 @@ def restart_history(state: VesicleState) -> VesicleState:
     scale is the bending time of the mesh scale, ∝ η h³/κ, so in γ̇t it shrinks with Ca: at
     v = 0.725, Ca = 0.0396, tol 2.5e-4 the restarted run needed accepted steps down to
     γ̇Δt 6.5e-6 (hence the default ``[time] dt_min``). One-step schemes have no history: the
-    state is returned as it is."""
-    return state.replace(past=())
+    state is returned as it is. The saddle solutions that warm-start the next solve go too
+    (after flips their entries belong to the old connectivity)."""
+    return state.replace(past=(), solutions=())
 
 
 _REGISTRY: dict[str, Integrator] = {i.name: i for i in (Euler(), Heun(), Trapezoidal(),

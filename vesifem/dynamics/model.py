@@ -104,6 +104,8 @@ class VelocityField:
         pressure: the volume constraint's multiplier p (0 without it).
         node_velocity: (N, 3) the velocity the operator's points move with
             (:meth:`VesicleModel.node_velocity`; None: ``velocity``, the Lagrangian motion).
+        solution: (3N + n_c,) the semi-implicit saddle system's solution (v and the
+            multipliers; the warm start of later solves), None for the explicit solve.
     """
 
     velocity: np.ndarray
@@ -117,6 +119,7 @@ class VelocityField:
     timings: dict = field(default_factory=dict)
     pressure: float = 0.0
     node_velocity: np.ndarray | None = None
+    solution: np.ndarray | None = None
 
     @property
     def advection(self) -> np.ndarray:
@@ -390,7 +393,8 @@ class VesicleModel:
 
     def solve_semi_implicit(self, X: np.ndarray, dt: float, gamma0: np.ndarray | None = None,
                             weight: float = 1.0,
-                            displacement: np.ndarray | None = None) -> VelocityField:
+                            displacement: np.ndarray | None = None,
+                            guess: np.ndarray | None = None) -> VelocityField:
         """Velocity v of a linearly implicit step that ends at X + d + w dt v (see
         :mod:`vesifem.dynamics.integrators` and :mod:`vesifem.dynamics.semi_implicit`).
 
@@ -412,9 +416,18 @@ class VesicleModel:
         Args:
             X: (N, 3) the geometry of the operators (points).
             dt: the step (simulation time).
-            gamma0: unused (the saddle solve is preconditioned, not warm-started).
+            gamma0: unused (the saddle solve is warm-started from ``guess``).
             weight: w.
             displacement: d (N, 3), or None for 0.
+            guess: (3N + n_c,) the GMRES initial iterate (extrapolated from earlier steps'
+                ``solution``: :func:`~vesifem.dynamics.state.extrapolate`), or None (or of
+                another length) for the preconditioned right-hand side. Measured with the
+                integrators' quadratic extrapolation (2026-12-21): the demo scene (642
+                nodes, adaptive semi-implicit-2 to γ̇t 12) 2635 -> 2283 GMRES iterations and
+                24 -> 20 dense-LU factorisations, t_tr 4.7106708 -> 4.7106698; the
+                benchmark's wall scene at 2562 nodes (fixed dt 0.025, 30 steps, near-field
+                LU) 489 iterations either way and 4 -> 2 factorisations (the lagged LU ages
+                more slowly: its excess iterations grow less).
 
         Raises:
             SolverError: GMRES did not converge, even with a fresh factorisation.
@@ -427,7 +440,9 @@ class VesicleModel:
             state.force - kappa * system.bilaplacian(np.asarray(displacement))
         xc = self.collocation_points(X)
         rhs = np.concatenate([self.background(xc).ravel() + G @ f_lin.ravel(), target])
-        r, fresh = self._solve_saddle(system, rhs, weight * dt, X)
+        if guess is not None and np.shape(guess) != rhs.shape:
+            guess = None
+        r, fresh = self._solve_saddle(system, rhs, weight * dt, X, guess)
         v, lam = system.split(r.x)
         f_gamma = system.tension_force(lam)
         nt = self.op.tension_nodes.size
@@ -439,7 +454,7 @@ class VesicleModel:
                              {"bending": t1 - t0, "bem": t2 - t1, "tension": t3 - t2,
                               "factorised": float(fresh)},
                              float(lam[nt]) if lam.size > nt else 0.0,
-                             self.node_velocity(X, v, state, system.K))
+                             self.node_velocity(X, v, state, system.K), r.x.copy())
 
     def _saddle_system(self, X: np.ndarray, wdt: float) -> tuple[SaddleSystem, SurfaceState,
                                                                   np.ndarray, tuple]:
@@ -474,7 +489,7 @@ class VesicleModel:
             snapshot, self.saddle_system)
 
     def _solve_saddle(self, system: SaddleSystem, rhs: np.ndarray, dt: float,
-                      points: np.ndarray | None = None,
+                      points: np.ndarray | None = None, guess: np.ndarray | None = None,
                       spent: linalg.KrylovResult | None = None
                       ) -> tuple[linalg.KrylovResult, bool]:
         """GMRES on the saddle system, preconditioned by a lagged factorisation.
@@ -486,12 +501,13 @@ class VesicleModel:
         (``spent``: the failed attempt, whose iterations the result includes). Before, a bad
         stale one could take the full 400 iterations before it was dropped (measured: 388 in
         one step after edge flips, a factorisation of the old connectivity being kept across
-        them). The fresh attempt starts from its own preconditioned right-hand side, not from
-        the failed iterate: on the 162-node oblate that takes 1 iteration where the failed
-        iterate took 4."""
+        them). The fresh attempt starts from ``guess`` again (None: its own preconditioned
+        right-hand side), not from the failed iterate: on the 162-node oblate that takes 1
+        iteration where the failed iterate took 4."""
         pre = self.preconditioner
         P, fresh = pre.preconditioner(system, dt, points)
-        r = linalg.gmres(system.operator(), rhs, self.gmres_rtol, x0=P @ rhs, M=P,
+        r = linalg.gmres(system.operator(), rhs, self.gmres_rtol,
+                         x0=P @ rhs if guess is None else guess, M=P,
                          restart=pre.max_iterations, maxiter=10,
                          budget=None if fresh else pre.budget())
         if spent is not None:
@@ -499,7 +515,7 @@ class VesicleModel:
         if not r.converged(self.gmres_rtol) and not fresh:
             pre.discard_current()
             del P  # (released before the fresh factorisation is made, not beside it)
-            return self._solve_saddle(system, rhs, dt, points, spent=r)
+            return self._solve_saddle(system, rhs, dt, points, guess, spent=r)
         if not r.converged(self.gmres_rtol):
             raise SolverError(f"the semi-implicit solve did not converge: relative residual "
                               f"{r.residual:.2e} after {r.iterations} GMRES iterations")

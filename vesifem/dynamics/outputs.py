@@ -107,8 +107,18 @@ def save_checkpoint(path: Path, state: VesicleState, history: History,
     np.savez(buf, points=state.points, tension=state.tension, t=state.t, step=state.step,
              past_t=np.array([t for t, _ in state.past], dtype=np.float64),
              past_points=np.array([p for _, p in state.past]).reshape(-1, *n),
-             **asdict(history), **extra)
+             **_solutions_arrays(state), **asdict(history), **extra)
     atomic_write(path, buf.getvalue())
+
+
+def _solutions_arrays(state: VesicleState) -> dict[str, np.ndarray]:
+    """The state's saddle solutions (the warm start, :attr:`VesicleState.solutions`) as
+    checkpoint arrays: a resumed run starts its next solve from the same iterate, so that it
+    repeats the uninterrupted run bitwise."""
+    if not state.solutions:
+        return {}
+    return {"solutions_t": np.array([t for t, _ in state.solutions], dtype=np.float64),
+            "solutions_z": np.array([z for _, z in state.solutions])}
 
 
 def load_triangles(path: Path) -> np.ndarray | None:
@@ -136,8 +146,10 @@ def load_preconditioner(path: Path) -> dict[str, np.ndarray] | None:
 def load_checkpoint(path: Path) -> tuple[VesicleState, History]:
     with np.load(path, allow_pickle=False) as ck:
         past = tuple(zip(ck["past_t"], ck["past_points"])) if "past_t" in ck.files else ()
+        solutions = tuple(zip(ck["solutions_t"], ck["solutions_z"])) \
+            if "solutions_t" in ck.files else ()
         state = VesicleState(ck["points"], ck["tension"], float(ck["t"]), int(ck["step"]),
-                             past)
+                             past, solutions)
         history = History(**{k: float(ck[k]) for k in History.__dataclass_fields__
                              if k in ck.files})
     return state, history
