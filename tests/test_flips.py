@@ -118,8 +118,8 @@ def test_curved_flips_put_the_new_edge_nodes_on_the_curved_surface():
     unmoved), and the new edges' nodes lie on the old curved surface, so every node is off
     the ellipsoid by at most that surface's own interpolation error (sampled) and the
     error converges as P2 interpolation, O(h³) (fitted order over 642 and 2562 nodes >= 2.5;
-    measured 3.9). A node at its new edge's chord midpoint would be off by the sagitta
-    L²κ/8, O(h²)."""
+    measured 3.9 with the flat meshes' 40° dihedral limit, 3.4 with the curved meshes' 80°).
+    A node at its new edge's chord midpoint would be off by the sagitta L²κ/8, O(h²)."""
     from test_regularize import _distorted_curved_mesh, _ellipsoid_distance, _interpolation_error
 
     axes = np.array([0.8, 0.8, 1.9])
@@ -140,6 +140,29 @@ def test_curved_flips_put_the_new_edge_nodes_on_the_curved_surface():
         hs.append(np.sqrt(measures(Q, m.triangles).area / len(m.vertex_indices())))
     order = np.log(errors[0] / errors[1]) / np.log(hs[0] / hs[1])
     assert order >= 2.5, (order, errors)
+
+
+def test_curved_flips_repair_a_cap_across_the_coarser_corner_mesh():
+    """The 642-node fem-p2 mesh of the tank-treading prolate (Ca = 0.7, free space, γ̇t = 4;
+    tests/data/p2_cap_mesh.npz, a frame of that run) has a cap triangle of smallest angle
+    14.2° (below the issue's 15°) whose long edge is not Delaunay (opposite angles 250.6°)
+    but whose two triangles meet at a dihedral angle of 45.5°: the corner triangles span two
+    node spacings. The flat meshes' 40° limit leaves it; the curved meshes' limit
+    (CURVED_MAX_DIHEDRAL_DEG) flips it, the smallest angle rising above 15° (measured:
+    29.9°), with a valid 6-node mesh whose moved nodes are the new edges' only."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "p2_cap_mesh.npz")
+    P, tri = data["points"], data["triangles"].astype(np.int64)
+    before = mesh_quality(P, tri[:, :3])[0]
+    assert before < 15.0
+    assert delaunay_flips(P, tri[:, :3])[1] == 0  # the 40° limit of flat meshes
+    R, new, n = flip_mesh(P, tri)
+    assert n > 0
+    SurfaceMesh(R, new)
+    assert mesh_quality(R, new[:, :3])[0] >= 15.0
+    moved = np.flatnonzero(np.any(R != P, axis=1))
+    assert set(moved) <= set(new[:, 3:].ravel()) and len(moved) <= n
 
 
 # -- runs ------------------------------------------------------------------------------------

@@ -156,19 +156,11 @@ def _tank_treading(level, ca, wall, flip_angle, end, length_equalisation=0.0,
                  output={"every": 0.5, "checkpoint_every": 2.0})
 
 
-#: the case that fem-p2 does not meet yet (measured 2026-12-21: smallest angle 14.2° at
-#: γ̇t 4, 12.8° at 17.5 and 10.97° at 18, ≥ 16.5° after; edge ratio ≤ 4.55): a known defect
-#: of the curved meshes' flips and smoothing, kept failing until it is repaired (strict)
-_P2_DEFECT = pytest.mark.xfail(strict=True, reason="fem-p2, Ca = 0.7, free space: the "
-                               "smallest angle dips to 10.97° at γ̇t 18 (target 15°)")
-
-
 def _quality_cases():
     for operator in ("fem-p1-lumped", "fem-p2"):
         for ca in (0.7, 2.0, 10.0):
             for wall in (True, False):
-                marks = [_P2_DEFECT] if (operator, ca, wall) == ("fem-p2", 0.7, False) else []
-                yield pytest.param(ca, wall, operator, marks=marks,
+                yield pytest.param(ca, wall, operator,
                                    id=f"{ca}-{'wall' if wall else 'free'}-{operator}")
 
 
@@ -192,9 +184,11 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall, 
 
     fem-p2 (642 nodes = 162 vertices; the curved meshes' smoothing and flips, measured
     2026-12-21 by benchmarks/bench_mesh_quality.py --operators fem-p2 --smoothing-passes 200):
-    initial 31.8° / 1.91; Ca = 0.7 wall 19.7° / 3.85, free space 10.97° / 4.55 (the known
-    defect, _P2_DEFECT); Ca = 2 wall 19.0° / 3.94, free 20.0° / 3.45; Ca = 10 wall 20.1° /
-    3.71, free 20.3° / 3.22."""
+    initial 31.8° / 1.91; Ca = 0.7 wall 19.7° / 3.85, free space 10.97° / 4.55 (dips at
+    γ̇t 4, 17.5 and 18: a cap whose flip the flat meshes' 40° dihedral limit refused);
+    Ca = 2 wall 19.0° / 3.94, free 20.0° / 3.45; Ca = 10 wall 20.1° / 3.71, free 20.3° /
+    3.22. With the curved meshes' 80° limit (flips.CURVED_MAX_DIHEDRAL_DEG, later that day):
+    Ca = 0.7 free space 20.0° / 3.39; FREE_REST."""
     from vesifem.dynamics.prepare import initial_mesh
 
     sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0,

@@ -187,9 +187,24 @@ def curved_after_flips(points: np.ndarray, triangles: np.ndarray,
     return P, np.concatenate([np.asarray(corners, dtype=np.int64), mids], axis=1)
 
 
+#: the largest dihedral angle of a flipped pair of a curved (6-node) mesh's corner triangles
+#: (degrees; flat meshes: :func:`delaunay_flips`' 40°). The corner triangles of a curved mesh
+#: span two node spacings, so a smooth surface bends twice as much across their edges:
+#: measured on the 642-node (162-vertex) fem-p2 prolate tank-treading at Ca = 0.7 in free
+#: space (γ̇t = 4), corner dihedral angles median 16.7°, 99th percentile 43.4°, largest
+#: 57.2°, where the 642-vertex flat meshes stay below 30°. With 40° the one non-Delaunay
+#: edge of that mesh (a cap triangle of 151°, smallest angle 14.2°, opposite angles summing
+#: to 250.6°) was not flipped (its dihedral angle 45.5°); flipped, the smallest angle is
+#: 29.9°. Twice the flat limit keeps the criterion's meaning (nearly coplanar at the scale
+#: of the elements); the facing check still refuses folds, and the new edge's node goes onto
+#: the old curved surface (:func:`curved_after_flips`).
+CURVED_MAX_DIHEDRAL_DEG = 80.0
+
+
 def flip_mesh(points: np.ndarray, triangles: np.ndarray,
               frozen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
-    """:func:`delaunay_flips` of a flat (T, 3) or curved (T, 6) mesh's corner triangles.
+    """:func:`delaunay_flips` of a flat (T, 3) or curved (T, 6) mesh's corner triangles
+    (on a curved one up to the dihedral angle :data:`CURVED_MAX_DIHEDRAL_DEG`).
 
     Args:
         points: (N, 3) node coordinates.
@@ -202,9 +217,11 @@ def flip_mesh(points: np.ndarray, triangles: np.ndarray,
     """
     tri = np.asarray(triangles, dtype=np.int64)
     P = np.asarray(points, dtype=np.float64)
-    corners, n = delaunay_flips(P, tri[:, :3], frozen=frozen)
     if tri.shape[1] == 3:
+        corners, n = delaunay_flips(P, tri, frozen=frozen)
         return P, corners, n
+    corners, n = delaunay_flips(P, tri[:, :3], frozen=frozen,
+                                max_dihedral_deg=CURVED_MAX_DIHEDRAL_DEG)
     if n == 0:
         return P, tri, 0
     P, tri6 = curved_after_flips(P, tri, corners)
