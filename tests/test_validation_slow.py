@@ -188,7 +188,9 @@ def test_flipped_mesh_keeps_its_quality_over_40_shear_times(tmp_path, ca, wall, 
     γ̇t 4, 17.5 and 18: a cap whose flip the flat meshes' 40° dihedral limit refused);
     Ca = 2 wall 19.0° / 3.94, free 20.0° / 3.45; Ca = 10 wall 20.1° / 3.71, free 20.3° /
     3.22. With the curved meshes' 80° limit (flips.CURVED_MAX_DIHEDRAL_DEG, later that day):
-    Ca = 0.7 free space 20.0° / 3.39; FREE_REST."""
+    Ca = 0.7 free space 20.0° / 3.39; Ca = 2 and 10 free space unchanged to every printed
+    digit (20.0° / 3.45, 20.3° / 3.22: no pair there needed the wider limit); the wall cases
+    were not rerun."""
     from vesifem.dynamics.prepare import initial_mesh
 
     sc = _tank_treading(3, ca, wall, 20.0, 40.0, length_equalisation=0.7, regularize=3.0,
