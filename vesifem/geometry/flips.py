@@ -192,7 +192,8 @@ def curved_after_flips(points: np.ndarray, triangles: np.ndarray,
 #: span two node spacings, so a smooth surface bends twice as much across their edges:
 #: measured on the 642-node (162-vertex) fem-p2 prolate tank-treading at Ca = 0.7 in free
 #: space (γ̇t = 4), corner dihedral angles median 16.7°, 99th percentile 43.4°, largest
-#: 57.2°, where the 642-vertex flat meshes stay below 30°. With 40° the one non-Delaunay
+#: 57.2°, where the 642-vertex flat mesh of the demo (fem-p1-lumped, prolate, γ̇t 12) has
+#: median 5.9° and largest 18.5°. With 40° the one non-Delaunay
 #: edge of that mesh (a cap triangle of 151°, smallest angle 14.2°, opposite angles summing
 #: to 250.6°) was not flipped (its dihedral angle 45.5°); flipped, the smallest angle is
 #: 29.9°. Twice the flat limit keeps the criterion's meaning (nearly coplanar at the scale
