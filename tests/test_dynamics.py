@@ -619,20 +619,20 @@ def test_the_min_angle_floor_holds_for_the_loop_control_net():
 def test_extrapolate_is_exact_for_quadratics_and_refuses_another_system():
     """The warm start's Lagrange extrapolation reproduces a quadratic in t from three
     solutions at uneven times (as adaptive steps leave them), a line from two, a constant
-    from one; vectors of another length (a changed system) give None."""
+    from one; vectors of different lengths (a changed system) give None."""
     from vesifem.dynamics.state import extrapolate
 
     c = np.random.default_rng(0).normal(size=(3, 5))
     z = lambda t: c[0] + c[1] * t + c[2] * t * t  # noqa: E731
     ts = (0.31, 0.2, 0.05)  # newest first
     hist = tuple((t, z(t)) for t in ts)
-    assert np.allclose(extrapolate(hist, 0.47, 5), z(0.47), rtol=0, atol=1e-12)
+    assert np.allclose(extrapolate(hist, 0.47), z(0.47), rtol=0, atol=1e-12)
     line = lambda t: c[0] + c[1] * t  # noqa: E731
-    assert np.allclose(extrapolate(tuple((t, line(t)) for t in ts[:2]), 0.5, 5), line(0.5),
+    assert np.allclose(extrapolate(tuple((t, line(t)) for t in ts[:2]), 0.5), line(0.5),
                        rtol=0, atol=1e-12)
-    assert np.array_equal(extrapolate(hist[:1], 9.0, 5), z(0.31))
-    assert extrapolate(hist, 0.47, 6) is None
-    assert extrapolate((), 0.47, 5) is None
+    assert np.array_equal(extrapolate(hist[:1], 9.0), z(0.31))
+    assert extrapolate(hist[:2] + ((0.05, np.zeros(6)),), 0.47) is None
+    assert extrapolate((), 0.47) is None
 
 
 def test_the_warm_start_saves_saddle_iterations_and_keeps_the_solution(oblate_model):

@@ -191,9 +191,7 @@ WARM_START_SOLUTIONS = 3
 
 def _guess(state: VesicleState, t: float) -> np.ndarray | None:
     """The warm start of a saddle solve for a step ending at t (None: none known)."""
-    if not state.solutions:
-        return None
-    return extrapolate(state.solutions, t, state.solutions[0][1].size)
+    return extrapolate(state.solutions, t)
 
 
 def _solutions(state: VesicleState, t: float, f: VelocityField) -> tuple:

@@ -49,18 +49,18 @@ class VesicleState:
         return replace(self, **changes)
 
 
-def extrapolate(history: tuple, t: float, size: int) -> np.ndarray | None:
-    """The Lagrange polynomial through ``history`` ((t_k, z_k), distinct t_k; all of them,
+def extrapolate(history: tuple, t: float) -> np.ndarray | None:
+    """The Lagrange polynomial through ``history`` ((t_k, z_k), newest first; all of them,
     up to three) evaluated at t: the warm start of a Krylov solve from the solutions of the
-    earlier ones; None where the history is empty or its vectors are not of length
-    ``size`` (the system changed)."""
-    if not history or any(zk.shape != (size,) for _, zk in history):
+    earlier ones; None where the history is empty or its vectors differ in length (the
+    system changed). Of solutions at the same time the newest counts."""
+    if not history or len({zk.shape for _, zk in history}) > 1:
         return None
     pts: list = []
-    for tk, zk in history:  # (a repeated time: the newest solution at it)
+    for tk, zk in history:
         if all(tk != tj for tj, _ in pts):
             pts.append((tk, zk))
-    out = np.zeros(size)
+    out = np.zeros_like(pts[0][1])
     for k, (tk, zk) in enumerate(pts):
         w = 1.0
         for j, (tj, _) in enumerate(pts):

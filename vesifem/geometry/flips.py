@@ -47,8 +47,12 @@ def _normal(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.cross(q - p, r - p)
 
 
+#: the largest dihedral angle of a flipped pair of flat triangles (degrees: "nearly coplanar")
+FLAT_MAX_DIHEDRAL_DEG = 40.0
+
+
 def delaunay_flips(points: np.ndarray, triangles: np.ndarray, tolerance: float = 1e-3,
-                   min_valence: int = 4, max_dihedral_deg: float = 40.0,
+                   min_valence: int = 4, max_dihedral_deg: float = FLAT_MAX_DIHEDRAL_DEG,
                    max_sweeps: int = 20,
                    frozen: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Flip the edges of a closed, consistently oriented triangulation that violate the
@@ -218,11 +222,11 @@ def flip_mesh(points: np.ndarray, triangles: np.ndarray,
     """
     tri = np.asarray(triangles, dtype=np.int64)
     P = np.asarray(points, dtype=np.float64)
-    if tri.shape[1] == 3:
-        corners, n = delaunay_flips(P, tri, frozen=frozen)
+    curved = tri.shape[1] == 6
+    corners, n = delaunay_flips(P, tri[:, :3], frozen=frozen, max_dihedral_deg=(
+        CURVED_MAX_DIHEDRAL_DEG if curved else FLAT_MAX_DIHEDRAL_DEG))
+    if not curved:
         return P, corners, n
-    corners, n = delaunay_flips(P, tri[:, :3], frozen=frozen,
-                                max_dihedral_deg=CURVED_MAX_DIHEDRAL_DEG)
     if n == 0:
         return P, tri, 0
     P, tri6 = curved_after_flips(P, tri, corners)
