@@ -3,11 +3,12 @@
 The dense assembly chooses a rule per (target, element) pair by the distance in element
 diameters (:mod:`vesifem.bem.quadrature`): adaptive subdivision below ``near_ratio``, the
 7-point rule up to ``far_ratio``, the 3-point rule beyond, Duffy with ``n_duffy``² points per
-sub-triangle at the target's own elements. This benchmark measures, for a few choices of
+sub-triangle at the target's own elements (on flat triangles ``n_duffy_flat_radial`` radial
+points where the wall image is far). This benchmark measures, for a few choices of
 those options, the assembly time (median of ``--repeat``, reused buffer, JIT excluded), the
 kernel evaluations per rule, and the error of the operator against a refined reference
-(near_ratio 3, far_ratio 8, degree-8 near and intermediate rules, degree-5 far rule, 12 Duffy
-points): relative L2 and max of S f for a smooth density f (sin x + z, cos y, xz), on the
+(near_ratio 3, far_ratio 8, degree-8 near and intermediate rules, degree-5 far rule, 12 × 12
+Duffy points): relative L2 and max of S f for a smooth density f (sin x + z, cos y, xz), on the
 spheroids of v = 0.635 with their lowest point 0.1 above the wall (structured meshes, the
 shipped scenes' family). The quadrature error is to be set against the discretisation error
 of the collocated single layer, ≈ 1e-3 on these meshes (the corrected point-sum backend,
@@ -39,16 +40,19 @@ OUT = Path(__file__).parent / "output"
 
 #: the option sets compared (name -> BemOptions fields): the rules shipped for curved elements
 #: (near 1.5, far 4), for flat P1 triangles (near 1.0, far 4: BemSurface.near_ratio)
-#: and cheaper ones
+#: and cheaper ones; "duffy 8 x 8" is the flat triangles' singular rule before 2026-12-21
+#: (since then 3 radial points where the wall image is far, BemOptions.n_duffy_flat_radial)
 VARIANTS = {
     "near 1.5, far 4": dict(near_ratio=1.5, far_ratio=4.0),
     "near 1.0, far 4": dict(near_ratio=1.0, far_ratio=4.0),
     "near 1.25, far 3": dict(near_ratio=1.25, far_ratio=3.0),
+    "near 1.0, far 3, duffy 8 x 8": dict(near_ratio=1.0, far_ratio=3.0,
+                                          n_duffy_flat_radial=None),
     "near 1.0, far 3": dict(near_ratio=1.0, far_ratio=3.0),
     "near 1.0, far 3, duffy 6": dict(near_ratio=1.0, far_ratio=3.0, n_duffy=6),
 }
 REFERENCE = dict(near_ratio=3.0, far_ratio=8.0, leaf_degree=8, mid_degree=8, far_degree=5,
-                 n_duffy=12)
+                 n_duffy=12, n_duffy_flat_radial=None)
 
 
 def main(levels=(3, 4), repeat=5):
@@ -76,7 +80,8 @@ def main(levels=(3, 4), repeat=5):
                                  error_l2=float(np.linalg.norm(u - ref) / np.linalg.norm(ref)),
                                  error_max=float(np.abs(u - ref).max() / np.abs(ref).max()),
                                  **{k: opts.get(k, getattr(BemOptions(), k)) for k in
-                                    ("near_ratio", "far_ratio", "n_duffy")}))
+                                    ("near_ratio", "far_ratio", "n_duffy",
+                                     "n_duffy_flat_radial")}))
                 print(rows[-1], flush=True)
     OUT.mkdir(exist_ok=True)
     write_csv(OUT / "bench_quadrature.csv", rows)

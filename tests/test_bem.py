@@ -170,6 +170,52 @@ def test_shared_far_sources_equal_the_same_rule_per_element(wall, rng):
     assert np.abs(shared.apply(f).ravel() - A @ f.ravel()).max() < 1e-13 * u
 
 
+def test_the_flat_singular_rule_needs_few_radial_points():
+    """On a flat 3-node triangle with the target at a corner, the Duffy Jacobian s cancels the
+    Oseen tensor's 1/r exactly and the linear basis is linear in s along each ray, so one
+    radial Gauss point integrates the free-space singular elements exactly: the operator
+    equals the 8 × 8 rule's to rounding with 1/8 of the singular evaluations. At the wall the
+    image part is smooth on the scale of the distance to the image; targets at least
+    FLAT_RADIAL_IMAGE_RATIO diameters from their image get 3 radial points, the others the
+    full rule. On a sphere 0.1 above the wall (the lowest targets' images 1.4 element
+    diameters away) the operator then moves by less than 1 % of the full rule's own error
+    against a refined reference (every rule refined), and 2 points would not be within it."""
+    from vesifem.bem.quadrature import FLAT_RADIAL_IMAGE_RATIO
+
+    m = unit_sphere(3, 1)
+    m = m.with_points(np.asarray(m.points) + [0.0, 1.1, 0.0])
+    f = np.random.default_rng(3).normal(size=(m.n_points, 3))
+
+    def apply(wall, **kw):
+        S = single_layer(m, wall, options=BemOptions(**kw))
+        return S.apply(f), S.kernel_evaluations[3]
+
+    fine = dict(n_duffy=16, n_duffy_flat_radial=None, near_ratio=3.0, far_ratio=8.0,
+                mid_degree=8, leaf_degree=8)
+    one, n1 = apply(False)
+    full, n8 = apply(False, n_duffy_flat_radial=None)
+    assert n8 == 8 * n1
+    assert np.abs(one - full).max() < 1e-13 * np.abs(full).max()
+
+    three, n3 = apply(True)
+    full, n8 = apply(True, n_duffy_flat_radial=None)
+    error = np.linalg.norm(full - apply(True, **fine)[0])
+    h = np.linalg.norm(m.points[m.triangles[:, 0]] - m.points[m.triangles[:, 1]], axis=1).max()
+    near_image = 2.0 * np.asarray(m.points)[:, 1] < FLAT_RADIAL_IMAGE_RATIO * h
+    assert near_image.any() and not near_image.all()
+    assert n3 < 0.5 * n8
+    assert np.linalg.norm(three - full) < 0.01 * error
+    two, _ = apply(True, n_duffy_flat_radial=2)
+    assert np.linalg.norm(two - full) > 0.01 * error
+
+    m2 = unit_sphere(2, 2)  # curved elements keep the full rule
+    counts = [single_layer(m2, False, options=BemOptions(n_duffy_flat_radial=r))
+              for r in (3, None)]
+    for S in counts:
+        S.apply(np.ones((m2.n_points, 3)))
+    assert counts[0].kernel_evaluations[3] == counts[1].kernel_evaluations[3]
+
+
 @pytest.mark.parametrize("order", [1, 2])
 def test_near_singular_off_surface_targets(order):
     """"Near" is closer than the element's near_ratio (1.0 element diameters for flat P1

@@ -8,7 +8,10 @@ diameter:
 * singular (x_i is a node of e): the reference triangle is split at the target's reference
   point into one to three sub-triangles with the target as a vertex, each mapped from the unit
   square by the Duffy transformation ξ = ξ_t + s[(P_k - ξ_t) + t(P_k+1 - P_k)], whose Jacobian
-  s·|det| cancels the 1/r singularity; n_duffy × n_duffy Gauss-Legendre points;
+  s·|det| cancels the 1/r singularity; n_duffy × n_duffy Gauss-Legendre points, except on
+  flat 3-node triangles, where the free-space integrand is linear in s: n_duffy angular
+  points times 1 radial point in free space (exact) and, at the wall, ``n_duffy_flat_radial``
+  where the target's image is at least :data:`FLAT_RADIAL_IMAGE_RATIO` diameters away;
 * near (r < near_ratio): adaptive subdivision of the reference triangle into four, recursively,
   until every leaf is farther than near_ratio times its own size from the singularity (or the
   depth reaches max_depth); the leaf rule on each leaf;
@@ -48,7 +51,8 @@ import numba as nb
 import numpy as np
 
 from vesifem.bem.elements import element_eval
-from vesifem.bem.green import green_block, oseen_distance
+from vesifem.bem.green import OSEEN, green_block, oseen_distance
+from vesifem.conventions import WALL_AXIS
 
 #: sources per block of far-field kernel evaluations (the applied operator keeps one block,
 #: 9 x 384 doubles of scratch per thread: 28 kB, in the L1/L2 caches; the matrix keeps all)
@@ -223,14 +227,46 @@ def _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
                     _push(green, x, batch, acc, slot, y, leaf_w[q] * area2 * J, b, n)
 
 
+#: at the wall, flat triangles take the reduced radial rule of the singular integral where
+#: the target's image (2y away, y its height above the wall) is at least this many element
+#: diameters away: the image part along a ray of length h is then analytic in a Bernstein
+#: ellipse of parameter ρ ≳ 4·ratio, and an n-point Gauss rule errs by about ρ^(-2n)
+#: (1e-7 relative for 3 points)
+FLAT_RADIAL_IMAGE_RATIO = 4.0
+
+
+@nb.njit(cache=True)
+def _flat_diameter(data, e):
+    """Longest edge of flat 3-node element ``e``."""
+    X, dofs = data[0], data[1]
+    h2 = 0.0
+    for a in range(3):
+        p, q = dofs[e, a], dofs[e, (a + 1) % 3]
+        d = (X[p, 0] - X[q, 0]) ** 2 + (X[p, 1] - X[q, 1]) ** 2 + (X[p, 2] - X[q, 2]) ** 2
+        h2 = max(h2, d)
+    return np.sqrt(h2)
+
+
 @nb.njit(cache=True, inline="always")
-def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, batch, acc, slot, y, b,
+def _singular_block(green, element, data, x, e, ut, vt, duffy, batch, acc, slot, y, b,
                     counts_i):
     """Put the points of ∫_e G(x, y) N_a(y) dS(y) for a target x on element e at reference
     point (ut, vt) into the batch for ``acc[slot]``: Duffy transformation of the one to three
-    sub-triangles with x as a vertex."""
+    sub-triangles with x as a vertex. ``duffy`` = (x, w, x_wall, w_wall, x_free, w_free):
+    Gauss-Legendre rules on [0, 1], the first of both directions, the others radial rules of
+    flat 3-node triangles, at the wall where the target's image is at least
+    :data:`FLAT_RADIAL_IMAGE_RATIO` diameters away and in free space
+    (:meth:`vesifem.bem.single_layer.SingleLayer.duffy_rules`)."""
     n = data[2][e]
+    gl_x, gl_w = duffy[0], duffy[1]
+    rad_x, rad_w = gl_x, gl_w
+    if n == 3:
+        if green == OSEEN:
+            rad_x, rad_w = duffy[4], duffy[5]
+        elif 2.0 * x[WALL_AXIS] >= FLAT_RADIAL_IMAGE_RATIO * _flat_diameter(data, e):
+            rad_x, rad_w = duffy[2], duffy[3]
     ng = gl_x.shape[0]
+    nr = rad_x.shape[0]
     for k in range(3):
         # reference triangle edges (P_k, P_k+1)
         if k == 0:
@@ -242,15 +278,15 @@ def _singular_block(green, element, data, x, e, ut, vt, gl_x, gl_w, batch, acc, 
         det = abs((p0 - ut) * (q1 - p1) - (p1 - vt) * (q0 - p0))
         if det < 1e-14:
             continue  # the target lies on this edge: no sub-triangle
-        counts_i[3] += ng * ng
-        for ia in range(ng):
-            sa = gl_x[ia]
+        counts_i[3] += nr * ng
+        for ia in range(nr):
+            sa = rad_x[ia]
             for ib in range(ng):
                 tb = gl_x[ib]
                 u = ut + sa * ((p0 - ut) + tb * (q0 - p0))
                 v = vt + sa * ((p1 - vt) + tb * (q1 - p1))
                 J = element_eval(element, e, u, v, data, y, b)
-                _push(green, x, batch, acc, slot, y, gl_w[ia] * gl_w[ib] * sa * det * J, b, n)
+                _push(green, x, batch, acc, slot, y, rad_w[ia] * gl_w[ib] * sa * det * J, b, n)
 
 
 def far_sources(far_rule, dofs: np.ndarray, ndofs: np.ndarray, elem_src: np.ndarray,
@@ -412,7 +448,7 @@ def _far_velocity(green, x, far, near, near_src, fm, fx, scale, g, u):
 @nb.njit(cache=True, parallel=True)
 def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing_uv,
                         centre, diam, far_rule, far, elem_src, mid_rule, leaf_pts, leaf_w,
-                        gl_x, gl_w, far_ratio, near_ratio, max_depth, matrix_mode, density,
+                        duffy, far_ratio, near_ratio, max_depth, matrix_mode, density,
                         scale, out, counts):
     """``scale`` times the single layer ∫G N dS over all elements: the matrix, written into
     ``out``, or the velocities, added to ``out``.
@@ -428,7 +464,8 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         far, elem_src: the far rule's shared sources (:func:`far_sources`) and the (E, nq)
             source of each of its points.
         leaf_pts, leaf_w: reference rule of the adaptive leaves.
-        gl_x, gl_w: Gauss-Legendre rule on [0, 1] of the Duffy transformation.
+        duffy: the Duffy transformation's Gauss-Legendre rules on [0, 1], (x, w, x_wall,
+            w_wall, x_free, w_free) as in :func:`_singular_block`.
         matrix_mode: True -> out (3M, 3N_dofs) dense matrix; False -> out (M, 3) velocities of
             ``density`` (N_dofs, 3).
         counts: (M, 4) int64, incremented by the number of kernel evaluations per target in
@@ -490,7 +527,7 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         for k in range(n_sing):
             s = sing_ptr[i] + k
             _singular_block(green, element, data, x, sing_elem[s], sing_uv[s, 0],
-                            sing_uv[s, 1], gl_x, gl_w, batch, acc, n_regular + k, y, b,
+                            sing_uv[s, 1], duffy, batch, acc, n_regular + k, y, b,
                             counts[i])
         _evaluate_batch(green, x, batch, acc)
         for r in range(n_regular):
@@ -511,7 +548,7 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
 @nb.njit(cache=True, parallel=True)
 def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_ptr,
                        sing_elem, sing_uv, centre, diam, far_rule, mid_rule, leaf_pts, leaf_w,
-                       gl_x, gl_w, far_ratio, near_ratio, max_depth, scale, out, counts):
+                       duffy, far_ratio, near_ratio, max_depth, scale, out, counts):
     """The element blocks ``scale`` ∫_e G(x_i, y) N_a(y) dS(y) of listed (target, element)
     pairs, by the same rules as :func:`single_layer_kernel`.
 
@@ -539,7 +576,7 @@ def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_
                     singular = s
             if singular >= 0:
                 _singular_block(green, element, data, x, e, sing_uv[singular, 0],
-                                sing_uv[singular, 1], gl_x, gl_w, batch, acc, p - p0, y, b,
+                                sing_uv[singular, 1], duffy, batch, acc, p - p0, y, b,
                                 counts[i])
             else:
                 _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,

@@ -62,6 +62,16 @@ class BemOptions:
     leaf_degree: int = 5
     max_depth: int = 10
     n_duffy: int = 8
+    #: radial Gauss-Legendre points of the Duffy rule on flat 3-node triangles at the wall.
+    #: There the Jacobian s cancels the Oseen tensor's 1/r exactly and the basis
+    #: is linear along each ray, so the free-space integrand is linear in s (one point is
+    #: exact); only the wall's image part is not, smooth on the scale of the distance to the
+    #: image (twice the gap to the wall): these points serve targets whose image is at least
+    #: ``quadrature.FLAT_RADIAL_IMAGE_RATIO`` element diameters away, the others keep
+    #: ``n_duffy``; in free space one point. None: ``n_duffy`` everywhere. Measured against 8
+    #: points on the wall scene's mesh (2562 nodes, gap 0.67, every target far from its
+    #: image): the applied velocity moves by 2.6e-6 relative with 2 points, 1.3e-9 with 3
+    n_duffy_flat_radial: int | None = 3
     #: single-layer backend (:mod:`vesifem.bem.backends`): auto, dense, corrected or fmm
     backend: str = "dense"
     #: point-sum backends: elements within this many diameters of a target get the exact
@@ -234,8 +244,7 @@ class SingleLayer:
         self.mid_rule = tabulate(surface.element, self.data, mp, mw)
         self.leaf_pts, self.leaf_w = (np.ascontiguousarray(a) for a in
                                       triangle_quadrature(o.leaf_degree))
-        gx, gw = np.polynomial.legendre.leggauss(o.n_duffy)
-        self.gl_x, self.gl_w = 0.5 * (gx + 1.0), 0.5 * gw
+        self.duffy = self.duffy_rules(o)
         corner = self.targets if surface.kind == "loop" else points
         c = corner[surface.corners]
         self.centre = np.ascontiguousarray(c.mean(axis=1))
@@ -244,6 +253,22 @@ class SingleLayer:
                                        np.linalg.norm(c[:, 2] - c[:, 0], axis=1)])
         self.setup_seconds = time.perf_counter() - t0
         self.kernel_evaluations = np.zeros(4, dtype=np.int64)
+
+    @staticmethod
+    def duffy_rules(options: BemOptions) -> tuple[np.ndarray, ...]:
+        """The singular rule's Gauss-Legendre rules on [0, 1], (x, w) pairs: ``n_duffy``
+        points (both directions of curved and Loop elements, the angular one of flat
+        triangles), then the radial ones of flat triangles at the wall
+        (``n_duffy_flat_radial``) and in free space (1 point, exact there); with
+        ``n_duffy_flat_radial`` None all three are the ``n_duffy`` rule."""
+        def rule(n):
+            x, w = np.polynomial.legendre.leggauss(n)
+            return 0.5 * (x + 1.0), 0.5 * w
+
+        full = rule(options.n_duffy)
+        if options.n_duffy_flat_radial is None:
+            return full + full + full
+        return full + rule(options.n_duffy_flat_radial) + rule(1)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -270,7 +295,7 @@ class SingleLayer:
                            np.ascontiguousarray(pair_ptr, dtype=np.int64),
                            np.ascontiguousarray(pair_elem, dtype=np.int64), s.sing_ptr,
                            s.sing_elem, s.sing_uv, self.centre, self.diam, self.far_rule,
-                           self.mid_rule, self.leaf_pts, self.leaf_w, self.gl_x, self.gl_w,
+                           self.mid_rule, self.leaf_pts, self.leaf_w, self.duffy,
                            self.far_ratio, self.near_ratio, o.max_depth, self.scale, out, counts)
         self.kernel_evaluations = counts.sum(axis=0)
         return out
@@ -293,7 +318,7 @@ class SingleLayer:
                             ptr, se, suv, self.centre, self.diam,
                             self.far_rule, self.far_sources, self.elem_src, self.mid_rule,
                             self.leaf_pts, self.leaf_w,
-                            self.gl_x, self.gl_w, self.far_ratio, self.near_ratio, o.max_depth,
+                            self.duffy, self.far_ratio, self.near_ratio, o.max_depth,
                             matrix_mode, density, 1.0 / (8.0 * np.pi * self.viscosity), out,
                             counts)
         self.kernel_evaluations = counts.sum(axis=0)
