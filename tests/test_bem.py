@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import fit_order
 
-from vesifem.bem import BemOptions, WallContactError, single_layer
+from vesifem.bem import BemOptions, BemSurface, WallContactError, single_layer
 from vesifem.bem.green import BLAKE, OSEEN, blake, evaluate, green_block, oseen
 from vesifem.fem import FemSurface
 from vesifem.geometry import icosphere, to_order2
@@ -305,6 +305,40 @@ def test_loop_surface_single_layer():
         u = S.apply(np.tile(f, (m.n_points, 1)))  # Loop coefficients of a uniform field
         errs.append(np.abs(u - 2 * f / 3).max())
     assert errs[1] < errs[0] < 2e-3
+
+
+def test_every_kind_of_call_uses_one_compilation_of_the_quadrature_kernels():
+    """The single-layer kernels compile once, whatever the inputs: read-only (the meshes'
+    and states' arrays) or writable points and densities, P1, P2 or Loop elements, wall or
+    free space, a float32 or float64 matrix, apply, off-surface evaluation and near blocks.
+    Each further argument type would be another compilation of minutes on a cold cache
+    (six of ``single_layer_kernel`` in one test run before 2026-12-21)."""
+    from vesifem.bem.quadrature import pair_blocks_kernel, single_layer_kernel, tabulate
+    from vesifem.geometry import SurfaceMesh
+    from vesifem.loop import subdivision_sphere
+    from vesifem.operators import make_operator
+
+    p1, p2 = unit_sphere(1, 1), unit_sphere(1, 2)
+    writable = np.array(p1.points) * 1.01
+    m = subdivision_sphere(1)
+    op = make_operator("loop", m)
+    loop_points = op.fit_control_points(np.asarray(m.points)) + [0.0, 3.0, 0.0]
+    raised = SurfaceMesh(np.asarray(p1.points) + [0.0, 3.0, 0.0], p1.triangles)
+    layers = [single_layer(p1), single_layer(raised, wall=True),
+              single_layer(p2), op.bem_surface().single_layer(loop_points, wall=True),
+              BemSurface.from_mesh(p1).single_layer(writable + [0.0, 3.0, 0.0], wall=True)]
+    for S in layers:
+        n = S.surface.n_dofs
+        for dtype in (np.float32, np.float64):
+            S.matrix(np.empty(S.shape, dtype=dtype))
+        f = np.ones((n, 3))
+        f.setflags(write=False)
+        S.apply(f)
+        S.apply(np.ones((n, 3)))
+        S.evaluate(np.array([[0.0, 0.0, 0.0]]) + S.targets.mean(axis=0), np.ones((n, 3)))
+        S.pair_blocks(np.array([0] + [1] * S.targets.shape[0]), np.zeros(1, dtype=np.int64))
+    for kernel in (single_layer_kernel, pair_blocks_kernel, tabulate):
+        assert len(kernel.signatures) == 1, kernel.signatures
 
 
 def test_wall_contact_raises():

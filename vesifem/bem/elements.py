@@ -111,22 +111,37 @@ def eval_loop(e, u, v, data, x_out, N_out):
     return np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
 
 
+def kernel_input(a, dtype: type = np.float64) -> np.ndarray:
+    """``a`` as a read-only C-contiguous array of ``dtype`` (a view where it already is one).
+
+    numba compiles one specialisation of a kernel per argument types, and a read-only array
+    is a type of its own. The meshes' and states' arrays are read-only, arrays made on the
+    way are not, so the kernels' inputs all pass through here: each kernel then compiles
+    once (a single-layer kernel takes minutes to compile on a cold cache).
+    """
+    v: np.ndarray = np.ascontiguousarray(a, dtype=dtype).view()
+    v.flags.writeable = False
+    return v
+
+
 def lagrange_data(points: np.ndarray, triangles: np.ndarray):
-    """The element-data tuple of a P1 (T, 3) or P2 (T, 6) mesh."""
-    tri = np.ascontiguousarray(triangles, dtype=np.int64)
+    """The element-data tuple of a P1 (T, 3) or P2 (T, 6) mesh (read-only arrays)."""
+    tri = kernel_input(triangles, np.int64)
     E = tri.shape[0]
-    return (np.ascontiguousarray(points, dtype=np.float64), tri,
-            np.full(E, tri.shape[1], dtype=np.int64), -np.ones(E, dtype=np.int64),
-            np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1, 1)),
-            np.zeros((6, 12, 15)))
+    return tuple(kernel_input(a, a.dtype.type) for a in (
+        np.asarray(points, dtype=np.float64), tri,
+        np.full(E, tri.shape[1], dtype=np.int64), -np.ones(E, dtype=np.int64),
+        np.zeros((1, 1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1, 1)),
+        np.zeros((6, 12, 15))))
 
 
 def loop_data(points: np.ndarray, elements):
     """The element-data tuple of Loop elements (:class:`vesifem.loop.patches.LoopElements`)
-    with control points ``points``."""
+    with control points ``points`` (read-only arrays)."""
     el = elements
-    return (np.ascontiguousarray(points, dtype=np.float64), el.patch, el.patch_size,
-            el.irregular, el.abar, el.limit_row, el.achild, el.tables)
+    return tuple(kernel_input(a, np.asarray(a).dtype.type) for a in (
+        np.asarray(points, dtype=np.float64), el.patch, el.patch_size, el.irregular, el.abar,
+        el.limit_row, el.achild, el.tables))
 
 
 #: Element type ids understood by :func:`element_eval`.

@@ -235,25 +235,14 @@ def _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
 FLAT_RADIAL_IMAGE_RATIO = 4.0
 
 
-@nb.njit(cache=True)
-def _flat_diameter(data, e):
-    """Longest edge of flat 3-node element ``e``."""
-    X, dofs = data[0], data[1]
-    h2 = 0.0
-    for a in range(3):
-        p, q = dofs[e, a], dofs[e, (a + 1) % 3]
-        d = (X[p, 0] - X[q, 0]) ** 2 + (X[p, 1] - X[q, 1]) ** 2 + (X[p, 2] - X[q, 2]) ** 2
-        h2 = max(h2, d)
-    return np.sqrt(h2)
-
-
 @nb.njit(cache=True, inline="always")
-def _singular_block(green, element, data, x, e, ut, vt, duffy, batch, acc, slot, y, b,
-                    counts_i):
+def _singular_block(green, element, data, x, e, ut, vt, diam_e, duffy, batch, acc, slot, y,
+                    b, counts_i):
     """Put the points of ∫_e G(x, y) N_a(y) dS(y) for a target x on element e at reference
-    point (ut, vt) into the batch for ``acc[slot]``: Duffy transformation of the one to three
-    sub-triangles with x as a vertex. ``duffy`` = (x, w, x_wall, w_wall, x_free, w_free):
-    Gauss-Legendre rules on [0, 1], the first of both directions, the others radial rules of
+    point (ut, vt), of diameter ``diam_e`` (its longest edge), into the batch for
+    ``acc[slot]``: Duffy transformation of the one to three sub-triangles with x as a vertex.
+    ``duffy`` = (x, w, x_wall, w_wall, x_free, w_free): Gauss-Legendre rules on [0, 1], the
+    first of both directions, the others radial rules of
     flat 3-node triangles, at the wall where the target's image is at least
     :data:`FLAT_RADIAL_IMAGE_RATIO` diameters away and in free space
     (:meth:`vesifem.bem.single_layer.SingleLayer.duffy_rules`)."""
@@ -263,7 +252,7 @@ def _singular_block(green, element, data, x, e, ut, vt, duffy, batch, acc, slot,
     if n == 3:
         if green == OSEEN:
             rad_x, rad_w = duffy[4], duffy[5]
-        elif 2.0 * x[WALL_AXIS] >= FLAT_RADIAL_IMAGE_RATIO * _flat_diameter(data, e):
+        elif 2.0 * x[WALL_AXIS] >= FLAT_RADIAL_IMAGE_RATIO * diam_e:
             rad_x, rad_w = duffy[2], duffy[3]
     ng = gl_x.shape[0]
     nr = rad_x.shape[0]
@@ -449,9 +438,9 @@ def _far_velocity(green, x, far, near, near_src, fm, fx, scale, g, u):
 def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing_uv,
                         centre, diam, far_rule, far, elem_src, mid_rule, leaf_pts, leaf_w,
                         duffy, far_ratio, near_ratio, max_depth, matrix_mode, density,
-                        scale, out, counts):
+                        scale, out, out32, counts):
     """``scale`` times the single layer ∫G N dS over all elements: the matrix, written into
-    ``out``, or the velocities, added to ``out``.
+    ``out`` or ``out32``, or the velocities, added to ``out``.
 
     Args:
         green: kernel id (:mod:`vesifem.bem.green`).
@@ -466,8 +455,11 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
         leaf_pts, leaf_w: reference rule of the adaptive leaves.
         duffy: the Duffy transformation's Gauss-Legendre rules on [0, 1], (x, w, x_wall,
             w_wall, x_free, w_free) as in :func:`_singular_block`.
-        matrix_mode: True -> out (3M, 3N_dofs) dense matrix; False -> out (M, 3) velocities of
-            ``density`` (N_dofs, 3).
+        matrix_mode: True -> the dense matrix (3M, 3N_dofs) in ``out32`` where that has
+            rows, else in ``out``; False -> out (M, 3) velocities of ``density`` (N_dofs, 3).
+            (Two outputs of fixed types, one of them empty, rather than one of either type:
+            each argument type is another compilation of this kernel, minutes on a cold
+            cache.)
         counts: (M, 4) int64, incremented by the number of kernel evaluations per target in
             the far, intermediate, adaptive and singular rules.
     """
@@ -480,7 +472,8 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
     fm, fx = _source_densities(far, density) if not matrix_mode else \
         (np.zeros((0, 3)), np.zeros((0, 3)))
     far2 = far_ratio * far_ratio
-    ncol = out.shape[1] if matrix_mode else 0
+    single = out32.shape[0] > 0
+    ncol = (out32.shape[1] if single else out.shape[1]) if matrix_mode else 0
     for i in nb.prange(M):
         x = targets[i]
         y = np.empty(3)
@@ -526,9 +519,9 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
                            batch, acc, r, y, b, stack, depth, counts[i])
         for k in range(n_sing):
             s = sing_ptr[i] + k
-            _singular_block(green, element, data, x, sing_elem[s], sing_uv[s, 0],
-                            sing_uv[s, 1], duffy, batch, acc, n_regular + k, y, b,
-                            counts[i])
+            e = sing_elem[s]
+            _singular_block(green, element, data, x, e, sing_uv[s, 0], sing_uv[s, 1],
+                            diam[e], duffy, batch, acc, n_regular + k, y, b, counts[i])
         _evaluate_batch(green, x, batch, acc)
         for r in range(n_regular):
             e = regular[r]
@@ -537,7 +530,10 @@ def single_layer_kernel(green, element, data, targets, sing_ptr, sing_elem, sing
             e = sing_elem[sing_ptr[i] + k]
             _flush(acc[n_regular + k], dofs[e], ndofs[e], matrix_mode, density, scale, rows,
                    u)
-        if matrix_mode:
+        if matrix_mode and single:
+            for k in range(3):
+                out32[3 * i + k, :] = rows[k]
+        elif matrix_mode:
             for k in range(3):
                 out[3 * i + k, :] = rows[k]
         else:
@@ -576,8 +572,8 @@ def pair_blocks_kernel(green, element, data, targets, pair_ptr, pair_elem, sing_
                     singular = s
             if singular >= 0:
                 _singular_block(green, element, data, x, e, sing_uv[singular, 0],
-                                sing_uv[singular, 1], duffy, batch, acc, p - p0, y, b,
-                                counts[i])
+                                sing_uv[singular, 1], diam[e], duffy, batch, acc, p - p0, y,
+                                b, counts[i])
             else:
                 _regular_block(green, element, data, x, e, centre, diam, far_rule, mid_rule,
                                leaf_pts, leaf_w, far_ratio, near_ratio, max_depth, batch, acc,

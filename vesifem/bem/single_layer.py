@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vesifem.bem import green as greens
-from vesifem.bem.elements import LAGRANGE, LOOP, lagrange_data, loop_data
+from vesifem.bem.elements import LAGRANGE, LOOP, kernel_input, lagrange_data, loop_data
 from vesifem.bem.quadrature import (
     far_sources,
     pair_blocks_kernel,
@@ -147,8 +147,8 @@ class BemSurface:
         order = np.argsort(targets, kind="stable")
         ptr = np.zeros(n + 1, dtype=np.int64)
         np.add.at(ptr, targets + 1, 1)
-        return (np.cumsum(ptr), np.ascontiguousarray(elems[order], dtype=np.int64),
-                np.ascontiguousarray(uv[order], dtype=np.float64))
+        return (kernel_input(np.cumsum(ptr), np.int64), kernel_input(elems[order], np.int64),
+                kernel_input(uv[order]))
 
     @classmethod
     def from_mesh(cls, mesh: SurfaceMesh) -> BemSurface:
@@ -220,7 +220,7 @@ class SingleLayer:
                                else options.far_ratio)
         self.green = greens.BLAKE if wall else greens.OSEEN
         self.data = surface._data_fn(points)
-        self.targets = np.ascontiguousarray(surface._targets_fn(points))
+        self.targets = kernel_input(surface._targets_fn(points))
         if self.wall:
             # the surface points (collocation targets) decide: for Loop the ``points`` are
             # control points off the surface, which may lie below the wall while the limit
@@ -237,12 +237,14 @@ class SingleLayer:
             fp, fw = triangle_quadrature(o.far_degree)
             n_src = self.data[1].shape[0] * fp.shape[0]
             self.elem_src = np.arange(n_src, dtype=np.int64).reshape(-1, fp.shape[0])
-        mp, mw = triangle_quadrature(o.mid_degree)
+        self.elem_src = kernel_input(self.elem_src, np.int64)
+        fp, fw = kernel_input(fp), kernel_input(fw)
+        mp, mw = (kernel_input(a) for a in triangle_quadrature(o.mid_degree))
         self.far_rule = tabulate(surface.element, self.data, fp, fw)
         self.far_sources = far_sources(self.far_rule, self.data[1], self.data[2],
                                        self.elem_src, n_src)
         self.mid_rule = tabulate(surface.element, self.data, mp, mw)
-        self.leaf_pts, self.leaf_w = (np.ascontiguousarray(a) for a in
+        self.leaf_pts, self.leaf_w = (kernel_input(a) for a in
                                       triangle_quadrature(o.leaf_degree))
         self.duffy = self.duffy_rules(o)
         corner = self.targets if surface.kind == "loop" else points
@@ -292,8 +294,8 @@ class SingleLayer:
         out = np.empty((pair_elem.size, self.data[1].shape[1], 3, 3))
         counts = np.zeros((self.targets.shape[0], 4), dtype=np.int64)
         pair_blocks_kernel(self.green, s.element, self.data, self.targets,
-                           np.ascontiguousarray(pair_ptr, dtype=np.int64),
-                           np.ascontiguousarray(pair_elem, dtype=np.int64), s.sing_ptr,
+                           kernel_input(pair_ptr, np.int64),
+                           kernel_input(pair_elem, np.int64), s.sing_ptr,
                            s.sing_elem, s.sing_uv, self.centre, self.diam, self.far_rule,
                            self.mid_rule, self.leaf_pts, self.leaf_w, self.duffy,
                            self.far_ratio, self.near_ratio, o.max_depth, self.scale, out, counts)
@@ -311,16 +313,21 @@ class SingleLayer:
         if targets is None:
             targets, ptr, se, suv = self.targets, s.sing_ptr, s.sing_elem, s.sing_uv
         else:  # off-surface targets: nothing is singular, near pairs are refined adaptively
-            ptr = np.zeros(targets.shape[0] + 1, dtype=np.int64)
-            se, suv = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+            targets = kernel_input(targets)
+            ptr = kernel_input(np.zeros(targets.shape[0] + 1), np.int64)
+            se, suv = kernel_input(np.zeros(0), np.int64), kernel_input(np.zeros((0, 2)))
         counts = np.zeros((targets.shape[0], 4), dtype=np.int64)
+        if out.dtype == np.float32:
+            out, out32 = np.zeros((0, 0)), out
+        else:
+            out32 = np.zeros((0, 0), dtype=np.float32)
         single_layer_kernel(self.green, s.element, self.data, targets,
                             ptr, se, suv, self.centre, self.diam,
                             self.far_rule, self.far_sources, self.elem_src, self.mid_rule,
                             self.leaf_pts, self.leaf_w,
                             self.duffy, self.far_ratio, self.near_ratio, o.max_depth,
-                            matrix_mode, density, 1.0 / (8.0 * np.pi * self.viscosity), out,
-                            counts)
+                            matrix_mode, kernel_input(density),
+                            1.0 / (8.0 * np.pi * self.viscosity), out, out32, counts)
         self.kernel_evaluations = counts.sum(axis=0)
 
     def matrix(self, out: np.ndarray | None = None) -> np.ndarray:

@@ -254,6 +254,13 @@ class LoopElements:
     tables: np.ndarray
     triangle_of_element: np.ndarray
 
+    def __post_init__(self):
+        # read-only, as the single layer's element data (vesifem.bem.elements.kernel_input):
+        # a numba kernel called with both writable and read-only tables compiles twice
+        for a in (self.corners, self.patch, self.patch_size, self.irregular, self.abar,
+                  self.limit_row, self.achild, self.tables, self.triangle_of_element):
+            a.setflags(write=False)
+
     @property
     def n_elements(self) -> int:
         return int(self.corners.shape[0])
