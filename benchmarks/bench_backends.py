@@ -11,7 +11,10 @@ Two tables, each configuration in its own subprocess so that its peak RSS is its
   fem-p1-lumped, semi-implicit dt = 0.025, one thread as a sweep worker, or ``--threads``)
   for ``--steps`` steps with ``backend = "auto"``, all set-up (operator, first JIT-cache loads
   excluded by a warm-up process) amortised: s/step, GMRES iterations per step,
-  factorisations, peak RSS.
+  factorisations, peak RSS. With ``--warm-up-steps K`` each case's process first runs K
+  steps of the same case (``warm_up_s``: numba's cached kernels loaded from disk, DOLFINx's
+  forms, BLAS and numba threads started), so that s/step is a sweep worker's second and
+  later run; without, its first.
 
 Also the kernel throughput on one thread (Blake evaluations/s of the scalar function, of the
 vectorised block kernel, of the point-sum kernel matrix and of the whole dense quadrature at
@@ -22,7 +25,8 @@ bench_backends_throughput.csv.
 
 Run: ``.venv/bin/python benchmarks/bench_backends.py [--levels 3 4 5 6] [--steps 20]
 [--step-levels 3 4 5] [--compare-levels 3 4] [--tables apply steps throughput]
-[--near-ratios element 1.5] [--steps-out NAME.csv] [--coarse-modes 0 36]``
+[--near-ratios element 1.5] [--steps-out NAME.csv] [--coarse-modes 0 36]
+[--warm-up-steps 2]``
 (``--compare-levels``: step cases also run with each preconditioner forced, the dense LU
 and the sparse near-field LU, to place ``DENSE_LU_MAX``; ``--near-ratios``: each step case
 with each adaptive-quadrature radius, ``element`` being the element's default;
@@ -95,7 +99,13 @@ def apply_case(level: int, backend: str) -> dict:
 
 
 def step_case(level: int, steps: int, preconditioner: str = "auto",
-              near_ratio: str = "element", coarse_modes: int | None = None) -> dict:
+              near_ratio: str = "element", coarse_modes: int | None = None,
+              warm_up_steps: int = 0) -> dict:
+    warm_up_s = 0.0
+    if warm_up_steps > 0:
+        t0 = time.perf_counter()
+        step_case(level, warm_up_steps, preconditioner, near_ratio, coarse_modes)
+        warm_up_s = time.perf_counter() - t0
     from vesifem.bem import BemOptions
     from vesifem.dynamics.model import DENSE_LU_MAX, VesicleModel
     from vesifem.dynamics.semi_implicit import COARSE_VELOCITY_MODES
@@ -136,7 +146,7 @@ def step_case(level: int, steps: int, preconditioner: str = "auto",
                 s_per_step=total / steps, bem_s=float(np.median(bem)),
                 solve_s=float(np.median(tension)), gmres_median=float(np.median(its)),
                 gmres_max=int(max(its)), factorisations=model.preconditioner.factorisations,
-                peak_rss_gb=_peak_rss_gb())
+                peak_rss_gb=_peak_rss_gb(), warm_up_steps=warm_up_steps, warm_up_s=warm_up_s)
 
 
 def throughput() -> dict:
@@ -227,7 +237,8 @@ def _ratio(near_ratio: str) -> float | None:
 
 
 def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("element",),
-         steps_out="bench_backends_steps.csv", threads=1, coarse_modes=(None,)):
+         steps_out="bench_backends_steps.csv", threads=1, coarse_modes=(None,),
+         warm_up_steps=0):
     from vesifem.bem.backends import fmm_available
     from vesifem.io.tables import write_csv
 
@@ -253,7 +264,8 @@ def main(levels, steps, step_levels, tables, compare_levels, near_ratios=("eleme
         for ratio in near_ratios:
             for modes in coarse_modes if pre != "dense" else (None,):
                 row = _sub(["--step", str(level), str(steps), pre, ratio,
-                            "default" if modes is None else str(modes)], threads=threads)
+                            "default" if modes is None else str(modes),
+                            str(warm_up_steps)], threads=threads)
                 if row:
                     step_rows.append(row)
                     print(json.dumps(row))
@@ -273,7 +285,8 @@ if __name__ == "__main__":
     elif len(sys.argv) > 1 and sys.argv[1] == "--step":
         print(json.dumps(step_case(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
                                    sys.argv[5],
-                                   None if sys.argv[6] == "default" else int(sys.argv[6]))))
+                                   None if sys.argv[6] == "default" else int(sys.argv[6]),
+                                   int(sys.argv[7]))))
     else:
         ap = argparse.ArgumentParser(description=__doc__)
         ap.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6])
@@ -294,7 +307,10 @@ if __name__ == "__main__":
         ap.add_argument("--coarse-modes", type=int, nargs="+", default=None,
                         help="step cases with the near-field LU run with each number of "
                         "coarse modes (0: the near-field LU alone; default: the model's)")
+        ap.add_argument("--warm-up-steps", type=int, default=0,
+                        help="steps of the same case run first in each case's process "
+                        "(0: the timed run is the process's first)")
         a = ap.parse_args()
         main(a.levels, a.steps, a.step_levels, a.tables, a.compare_levels,
              a.near_ratios, a.steps_out, a.threads,
-             tuple(a.coarse_modes) if a.coarse_modes else (None,))
+             tuple(a.coarse_modes) if a.coarse_modes else (None,), a.warm_up_steps)

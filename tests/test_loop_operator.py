@@ -86,6 +86,28 @@ def test_divergence_operator(ellipsoid_op, rng):
     assert np.abs((st.mass @ ft).sum(axis=0)).max() < 1e-10
 
 
+def test_every_kind_of_call_uses_one_compilation_of_the_loop_kernels(ellipsoid_op):
+    """The Loop element kernels compile once, whatever array the caller passes: the refit's
+    F-ordered writable points, a copy in C order, read-only state points (before
+    2026-12-22 a test run compiled ``element_arrays`` eight times, about 10 s each)."""
+    from vesifem.loop import kernels
+
+    op, X = ellipsoid_op
+    frozen = np.array(X)
+    frozen.setflags(write=False)
+    for P in (np.asfortranarray(X), np.ascontiguousarray(X), frozen):
+        op.evaluate(P)
+        op.evaluate(P, divergence=False)
+        op.energy(P)
+        op.energy_gradient(P)
+        op.stiffness(P)
+        op.bending_hessian(P)
+        op.area_volume(P)
+    for kernel in (kernels.element_arrays, kernels.laplacian_arrays,
+                   kernels.surface_quadrature):
+        assert len(kernel.signatures) == 1, kernel.signatures
+
+
 def test_fit_interpolates_targets():
     m = scale_to_ellipsoid(subdivision_sphere(3), [1.5, 1.5, 0.5])
     op = make_operator("loop", m)

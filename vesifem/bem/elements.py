@@ -27,6 +27,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from vesifem.geometry.arrays import kernel_input
 from vesifem.loop.patches import eval_element
 
 
@@ -109,19 +110,6 @@ def eval_loop(e, u, v, data, x_out, N_out):
     c1 = xu2 * xv0 - xu0 * xv2
     c2 = xu0 * xv1 - xu1 * xv0
     return np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-
-
-def kernel_input(a, dtype: type = np.float64) -> np.ndarray:
-    """``a`` as a read-only C-contiguous array of ``dtype`` (a view where it already is one).
-
-    numba compiles one specialisation of a kernel per argument types, and a read-only array
-    is a type of its own. The meshes' and states' arrays are read-only, arrays made on the
-    way are not, so the kernels' inputs all pass through here: each kernel then compiles
-    once (a single-layer kernel takes minutes to compile on a cold cache).
-    """
-    v: np.ndarray = np.ascontiguousarray(a, dtype=dtype).view()
-    v.flags.writeable = False
-    return v
 
 
 def lagrange_data(points: np.ndarray, triangles: np.ndarray):

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vesifem.bem import green as greens
-from vesifem.bem.elements import LAGRANGE, LOOP, kernel_input, lagrange_data, loop_data
+from vesifem.bem.elements import LAGRANGE, LOOP, lagrange_data, loop_data
 from vesifem.bem.quadrature import (
     far_sources,
     pair_blocks_kernel,
@@ -29,6 +29,7 @@ from vesifem.bem.quadrature import (
     tabulate,
 )
 from vesifem.conventions import WALL_AXIS
+from vesifem.geometry.arrays import kernel_input
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.geometry.reference import node_coordinates, triangle_quadrature
 

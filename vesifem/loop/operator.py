@@ -15,6 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from vesifem.geometry.arrays import kernel_input
 from vesifem.geometry.mesh import SurfaceMesh
 from vesifem.loop import kernels
 from vesifem.loop.patches import LoopElements, build_elements
@@ -91,14 +92,20 @@ class LoopOperator(SurfaceOperator):
             self._div_scatter_ = _Scatter(el.patch, el.patch_size, self.n_nodes, block=3)
         return self._div_scatter_
 
+    def _kernel_points(self, points) -> np.ndarray:
+        """The checked control points (N, 3) as the Loop kernels take them (read-only, C
+        order: :func:`~vesifem.geometry.arrays.kernel_input`), so that each kernel compiles
+        once whatever array the caller has (a refit returns F order)."""
+        return kernel_input(self._check(points))
+
     @property
     def tension_nodes(self) -> np.ndarray:
         return np.arange(self.n_nodes)
 
     def evaluate(self, points, divergence: bool = True) -> SurfaceState:
-        X = self._check(points)
+        X = self._kernel_points(points)
         energy, grad, Me, De, _ = kernels.element_arrays(X, *self._args, self.kappa, True,
-                                                         True, divergence)
+                                                         True, divergence, False)
         M = self._mass_scatter(Me)
         D = self._div_scatter()(De) if divergence else sp.csr_matrix((self.n_nodes,
                                                                      3 * self.n_nodes))
@@ -107,17 +114,18 @@ class LoopOperator(SurfaceOperator):
         return SurfaceState(X, float(energy), grad, force, M, D, solver)
 
     def energy(self, points) -> float:
-        X = self._check(points)
-        e = kernels.element_arrays(X, *self._args, self.kappa, False, False, False)[0]
+        X = self._kernel_points(points)
+        e = kernels.element_arrays(X, *self._args, self.kappa, False, False, False, False)[0]
         return float(e)
 
     def energy_gradient(self, points) -> np.ndarray:
-        X = self._check(points)
-        return kernels.element_arrays(X, *self._args, self.kappa, True, False, False)[1]
+        X = self._kernel_points(points)
+        return kernels.element_arrays(X, *self._args, self.kappa, True, False, False,
+                                      False)[1]
 
     def stiffness(self, points) -> sp.csr_matrix:
         """(N, N) Laplace-Beltrami stiffness ∫∇sN_a·∇sN_b dS of the limit surface."""
-        X = self._check(points)
+        X = self._kernel_points(points)
         Ke = kernels.element_arrays(X, *self._args, self.kappa, False, False, False, True)[4]
         return self._mass_scatter(Ke)
 
@@ -130,7 +138,7 @@ class LoopOperator(SurfaceOperator):
         against it up to 2.7 at 642 control points), and SBDF2 is unstable at large steps
         where the true stiffness exceeds the implicit one by more than 1/3 (its Ca = 0
         relaxation blew up: tests/test_dynamics.py)."""
-        X = self._check(points)
+        X = self._kernel_points(points)
         return self._mass_scatter(kernels.laplacian_arrays(X, *self._args))
 
     # -- limit surface ---------------------------------------------------------------------
@@ -172,7 +180,7 @@ class LoopOperator(SurfaceOperator):
     def quadrature_points(self, points):
         """Positions (Q, 3), area weights (Q,), normals (Q, 3), H and K (Q,) at the
         quadrature points of the limit surface."""
-        return kernels.surface_quadrature(self._check(points), *self._args)
+        return kernels.surface_quadrature(self._kernel_points(points), *self._args)
 
     def area_volume(self, points) -> tuple[float, float]:
         """Area and enclosed volume of the limit surface (by the quadrature)."""
