@@ -240,6 +240,40 @@ def test_the_sparse_lu_solves_the_near_field_system_as_lapack_does():
         sparse_lu(singular)(np.ones(2))
 
 
+@pytest.mark.parametrize("operator", ["fem-p1-lumped", "fem-p1"])
+def test_the_near_field_lu_solves_the_extended_system_of_the_module_docstring(operator):
+    """The near-field preconditioner's solve (v, γ) with its auxiliary unknowns
+    w = M⁻¹K v and s = M⁻¹(dt κ K w + Dᵀγ) satisfies the extended system L v + G_n s = r_1,
+    M s - dt κ K w - Dᵀγ = 0, M w - K v = 0, D v = r_2, built here from the system's parts,
+    to the residual of a backward-stable solve (1e-10 of ‖A‖‖x‖); for a lumped M by the
+    smaller system with w eliminated (6N + n_c unknowns, 9N + n_c otherwise)."""
+    import scipy.sparse as sp
+
+    from vesifem.dynamics.semi_implicit import near_field_lu
+
+    S = oblate_saddle_system(operator)
+    n, n3, nc = S.n, 3 * S.n, S.D.shape[0]
+    lumped = S.mass.diagonal is not None
+    assert lumped == (operator == "fem-p1-lumped")
+    assert S.near_field().shape[0] == (6 if lumped else 9) * n + nc
+    r = np.random.default_rng(5).normal(size=n3 + nc)
+    z = near_field_lu(S)(r)
+    v, gamma = z[:n3], z[n3:]
+    I3 = sp.eye(3, format="csr")
+    M3, K3 = sp.kron(S.mass.M, I3, format="csr"), sp.kron(S.K, I3, format="csr")
+    w = sp.linalg.spsolve(sp.csc_matrix(M3), K3 @ v)
+    s = sp.linalg.spsolve(sp.csc_matrix(M3), S.dt_kappa * (K3 @ w) + S.DT @ gamma)
+    A = sp.bmat([[S.L3, S.G.near_matrix(), None, sp.csr_matrix((n3, nc))],
+                 [None, M3, -S.dt_kappa * K3, -S.DT],
+                 [-K3, None, M3, None],
+                 [S.D, None, None, sp.csr_matrix((nc, nc))]], format="csr")
+    x = np.concatenate([v, s, w, gamma])
+    rhs = np.concatenate([r[:n3], np.zeros(2 * n3), r[n3:]])
+    norm_a = sp.linalg.norm(A, 1)
+    assert np.abs(A @ x - rhs).max() <= 1e-10 * (norm_a * np.abs(x).max()
+                                                 + np.abs(rhs).max())
+
+
 _LEAK_PROBE = """
 import gc, os, numpy as np, scipy.sparse as sp
 from vesifem.linalg import sparse_lu

@@ -70,6 +70,11 @@ class MassSolver:
         self.iterations = 0
 
     @property
+    def diagonal(self) -> np.ndarray | None:
+        """(N,) the diagonal of a lumped (diagonal) M, else None."""
+        return self._diag
+
+    @property
     def is_direct(self) -> bool:
         """True when a solve is exact (diagonal or factorised M), not an iterative CG."""
         return self._diag is not None or self._lu is not None

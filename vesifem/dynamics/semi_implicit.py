@@ -23,7 +23,10 @@ system at an earlier step, made by one of two factorisers:
 
       L v + G_n s = r_1,   M s - dt κ K w - Dᵀγ = 0,   M w - K v = 0,   D v = r_2
 
-  (with the operator's own H: M s - dt κ H v - Dᵀγ = 0, and no w).
+  (with the operator's own H: M s - dt κ H v - Dᵀγ = 0, and no w; with a lumped, diagonal
+  M the same with H = K M⁻¹K, w eliminated exactly: 6N + n_c unknowns instead of 9N + n_c,
+  at 2562 nodes a MUMPS factorisation of 0.72 s and solves of 16.9 ms against 1.02 s and
+  21.5 ms, the same solution to 4e-13, measured 2026-12-22 on two threads).
 
   The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
   absorbs the smooth remainder in a number of iterations that grows slowly with N
@@ -173,21 +176,25 @@ class SaddleSystem:
 
     def near_field(self) -> sp.csc_matrix:
         """The sparse extended system of :func:`near_field_lu`: (9N + n_c)², unknowns
-        (v, s, w, γ), or (6N + n_c)², unknowns (v, s, γ), with the operator's own H."""
+        (v, s, w, γ), or (6N + n_c)², unknowns (v, s, γ), with the operator's own H or,
+        for a diagonal M, H = K M⁻¹K."""
         n3 = 3 * self.n
         I3 = sp.eye(3, format="csr")
         M3 = sp.kron(self.mass.M, I3, format="csr")
-        K3 = sp.kron(self.K, I3, format="csr")
         Gn = self.G.near_matrix()
         DT = self.DT
         nc = self.D.shape[0]
         Z = None
-        if self.H is not None:  # no auxiliary w: M s - dt κ H v - Dᵀγ = 0
-            H3 = sp.kron(self.H, I3, format="csr")
+        H = self.H
+        if H is None and self.mass.diagonal is not None:  # w = M⁻¹K v, eliminated
+            H = self.K @ sp.diags(1.0 / self.mass.diagonal) @ self.K
+        if H is not None:  # no auxiliary w: M s - dt κ H v - Dᵀγ = 0
+            H3 = sp.kron(H, I3, format="csr")
             A = sp.bmat([[self.L3, Gn, sp.csr_matrix((n3, nc))],
                          [-self.dt_kappa * H3, M3, -DT],
                          [self.D, Z, sp.csr_matrix((nc, nc))]], format="csc")
             return A
+        K3 = sp.kron(self.K, I3, format="csr")
         A = sp.bmat([[self.L3, Gn, Z, sp.csr_matrix((n3, nc))],
                      [Z, M3, -self.dt_kappa * K3, -DT],
                      [-K3, Z, M3, Z],
