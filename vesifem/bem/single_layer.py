@@ -127,7 +127,6 @@ class BemSurface:
     P2 its order (``tests/test_bem.py``).
     """
 
-    kind: str
     n_dofs: int
     sing_ptr: np.ndarray
     sing_elem: np.ndarray
@@ -169,7 +168,7 @@ class BemSurface:
             far_shared = (np.array([[0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]), np.full(3, 1.0 / 6.0),
                           np.ascontiguousarray(topo.tri_edges, dtype=np.int64),
                           int(topo.edges.shape[0]))
-        return cls("lagrange", mesh.n_points, ptr, el, uv, tri[:, :3],
+        return cls(mesh.n_points, ptr, el, uv, tri[:, :3],
                    lambda X: lagrange_data(X, tri), lambda X: np.asarray(X, dtype=np.float64),
                    LAGRANGE, 1.0 if order == 1 else 1.5, 3.0 if order == 1 else 4.0,
                    far_shared)
@@ -187,7 +186,7 @@ class BemSurface:
         ptr, se, uv = cls._csr(el.corners.ravel(), np.repeat(np.arange(E), 3),
                                np.tile(ref, (E, 1)), n)
         L = limit_matrix
-        return cls("loop", n, ptr, se, uv, el.corners,
+        return cls(n, ptr, se, uv, el.corners,
                    lambda X: loop_data(X, el), lambda X: L @ np.asarray(X, dtype=np.float64),
                    LOOP)
 
@@ -248,8 +247,7 @@ class SingleLayer:
         self.leaf_pts, self.leaf_w = (kernel_input(a) for a in
                                       triangle_quadrature(o.leaf_degree))
         self.duffy = self.duffy_rules(o)
-        corner = self.targets if surface.kind == "loop" else points
-        c = corner[surface.corners]
+        c = self.targets[surface.corners]  # the corners on the surface (Loop: limit points)
         self.centre = np.ascontiguousarray(c.mean(axis=1))
         self.diam = np.maximum.reduce([np.linalg.norm(c[:, 0] - c[:, 1], axis=1),
                                        np.linalg.norm(c[:, 1] - c[:, 2], axis=1),
