@@ -5,10 +5,10 @@ For a lumped (diagonal) mass matrix the extended system of
 
 * ``9N``: (v, s, w, γ), w = M⁻¹K v and s = M⁻¹(dt κ K w + Dᵀγ) as unknowns (the form of
   consistent mass matrices);
-* ``6N``: (v, s, γ), w eliminated (H = K M⁻¹K in the s rows: what ``near_field`` builds for a
-  lumped M);
+* ``6N``: (v, s, γ), w eliminated (H = K M⁻¹K in the s rows: ``near_field()``, a lumped
+  M's form below :data:`~vesifem.dynamics.semi_implicit.NEAR_FIELD_ELIMINATE_S_MIN` nodes);
 * ``3N``: (v, γ), s eliminated too: (L + dt κ G_n M⁻¹H) v + G_n M⁻¹Dᵀγ = r_1, D v = r_2,
-  with the wider sparsity of G_n K M⁻¹K.
+  with the wider sparsity of G_n K M⁻¹K (``near_field(eliminate_s=True)``, from there on).
 
 On the paper's initial system (oblate v = 0.635 at h0 = 1.1, wall shear Ca = 2,
 fem-p1-lumped, dt = 0.025) each form is factorised by :func:`vesifem.linalg.sparse_lu`
@@ -35,25 +35,20 @@ OUT = Path(__file__).parent / "output"
 
 
 def forms(system) -> dict[str, sp.csr_matrix]:
-    """The three forms (module docstring) of a lumped system's near-field matrix."""
+    """The three forms (module docstring) of a lumped system's near-field matrix: the 9N
+    one built here (the package builds it for consistent mass matrices only), the others
+    as :meth:`~vesifem.dynamics.semi_implicit.SaddleSystem.near_field` does."""
     S = system
     n3, nc = 3 * S.n, S.D.shape[0]
     I3 = sp.eye(3, format="csr")
-    Minv = sp.diags(1.0 / S.mass.diagonal)
     M3 = sp.kron(S.mass.M, I3, format="csr")
-    M3inv = sp.kron(Minv, I3, format="csr")
     K3 = sp.kron(S.K, I3, format="csr")
-    H3 = sp.kron(S.K @ Minv @ S.K, I3, format="csr")
-    Gn, DT, dk = S.G.near_matrix(), S.DT, S.dt_kappa
-    zc = sp.csr_matrix((nc, nc))
     return {
-        "9N": sp.bmat([[S.L3, Gn, None, sp.csr_matrix((n3, nc))],
-                       [None, M3, -dk * K3, -DT], [-K3, None, M3, None],
-                       [S.D, None, None, zc]], format="csr"),
-        "6N": sp.bmat([[S.L3, Gn, None], [-dk * H3, M3, -DT], [S.D, None, zc]],
-                      format="csr"),
-        "3N": sp.bmat([[S.L3 + dk * (Gn @ M3inv @ H3), Gn @ M3inv @ DT], [S.D, zc]],
-                      format="csr"),
+        "9N": sp.bmat([[S.L3, S.G.near_matrix(), None, sp.csr_matrix((n3, nc))],
+                       [None, M3, -S.dt_kappa * K3, -S.DT], [-K3, None, M3, None],
+                       [S.D, None, None, sp.csr_matrix((nc, nc))]], format="csr"),
+        "6N": sp.csr_matrix(S.near_field()),
+        "3N": sp.csr_matrix(S.near_field(eliminate_s=True)),
     }
 
 

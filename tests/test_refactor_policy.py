@@ -240,38 +240,62 @@ def test_the_sparse_lu_solves_the_near_field_system_as_lapack_does():
         sparse_lu(singular)(np.ones(2))
 
 
-@pytest.mark.parametrize("operator", ["fem-p1-lumped", "fem-p1"])
-def test_the_near_field_lu_solves_the_extended_system_of_the_module_docstring(operator):
-    """The near-field preconditioner's solve (v, γ) with its auxiliary unknowns
-    w = M⁻¹K v and s = M⁻¹(dt κ K w + Dᵀγ) satisfies the extended system L v + G_n s = r_1,
-    M s - dt κ K w - Dᵀγ = 0, M w - K v = 0, D v = r_2, built here from the system's parts,
-    to the residual of a backward-stable solve (1e-10 of ‖A‖‖x‖); for a lumped M by the
-    smaller system with w eliminated (6N + n_c unknowns, 9N + n_c otherwise)."""
+def _extended_system_residual(S, z: np.ndarray, r: np.ndarray) -> float:
+    """The solve z = (v, γ) of a near-field system with its auxiliary unknowns
+    w = M⁻¹K v and s = M⁻¹(dt κ K w + Dᵀγ) put into the extended system of the module
+    docstring, built here from the system's parts, with right-hand side (r_1, 0, 0, r_2):
+    the largest residual relative to ‖A‖₁‖x‖∞ + ‖rhs‖∞."""
     import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
 
-    from vesifem.dynamics.semi_implicit import near_field_lu
-
-    S = oblate_saddle_system(operator)
-    n, n3, nc = S.n, 3 * S.n, S.D.shape[0]
-    lumped = S.mass.diagonal is not None
-    assert lumped == (operator == "fem-p1-lumped")
-    assert S.near_field().shape[0] == (6 if lumped else 9) * n + nc
-    r = np.random.default_rng(5).normal(size=n3 + nc)
-    z = near_field_lu(S)(r)
+    n3, nc = 3 * S.n, S.D.shape[0]
     v, gamma = z[:n3], z[n3:]
     I3 = sp.eye(3, format="csr")
-    M3, K3 = sp.kron(S.mass.M, I3, format="csr"), sp.kron(S.K, I3, format="csr")
-    w = sp.linalg.spsolve(sp.csc_matrix(M3), K3 @ v)
-    s = sp.linalg.spsolve(sp.csc_matrix(M3), S.dt_kappa * (K3 @ w) + S.DT @ gamma)
+    M3, K3 = sp.kron(S.mass.M, I3, format="csc"), sp.kron(S.K, I3, format="csr")
+    w = sla.spsolve(M3, K3 @ v)
+    s = sla.spsolve(M3, S.dt_kappa * (K3 @ w) + S.DT @ gamma)
     A = sp.bmat([[S.L3, S.G.near_matrix(), None, sp.csr_matrix((n3, nc))],
                  [None, M3, -S.dt_kappa * K3, -S.DT],
                  [-K3, None, M3, None],
                  [S.D, None, None, sp.csr_matrix((nc, nc))]], format="csr")
     x = np.concatenate([v, s, w, gamma])
     rhs = np.concatenate([r[:n3], np.zeros(2 * n3), r[n3:]])
-    norm_a = sp.linalg.norm(A, 1)
-    assert np.abs(A @ x - rhs).max() <= 1e-10 * (norm_a * np.abs(x).max()
-                                                 + np.abs(rhs).max())
+    return float(np.abs(A @ x - rhs).max()
+                 / (sla.norm(A, 1) * np.abs(x).max() + np.abs(rhs).max()))
+
+
+@pytest.mark.parametrize("operator, eliminate_s, factor",
+                         [("fem-p1-lumped", False, 6), ("fem-p1-lumped", True, 3),
+                          ("fem-p1", False, 9)])
+def test_each_near_field_form_solves_the_extended_system_of_the_module_docstring(
+        operator, eliminate_s, factor):
+    """Each form of the near-field system (9N + n_c unknowns for a consistent M; 6N + n_c,
+    w eliminated, or 3N + n_c, s too, for a lumped one) solved by
+    :func:`vesifem.linalg.sparse_lu` satisfies the extended system built from the parts to
+    the residual of a backward-stable solve (1e-10 of ‖A‖‖x‖), and so does the
+    preconditioner's own solve (:func:`near_field_lu`, which picks the form by the mesh
+    size: 6N + n_c at 162 nodes)."""
+    from vesifem.dynamics.semi_implicit import NEAR_FIELD_ELIMINATE_S_MIN, near_field_lu
+    from vesifem.linalg import sparse_lu
+
+    S = oblate_saddle_system(operator)
+    n3, nc = 3 * S.n, S.D.shape[0]
+    assert (S.mass.diagonal is not None) == (operator == "fem-p1-lumped")
+    A = S.near_field(eliminate_s=eliminate_s)
+    assert A.shape[0] == factor * S.n + nc
+    r = np.random.default_rng(5).normal(size=n3 + nc)
+    m = A.shape[0] - nc
+    rhs = np.zeros(A.shape[0])
+    rhs[:n3], rhs[m:] = r[:n3], r[n3:]
+    z = sparse_lu(A)(rhs)
+    assert _extended_system_residual(S, np.concatenate([z[:n3], z[m:]]), r) <= 1e-10
+    assert S.n < NEAR_FIELD_ELIMINATE_S_MIN
+    assert _extended_system_residual(S, near_field_lu(S)(r), r) <= 1e-10
+
+
+def test_s_is_eliminated_only_with_a_lumped_mass_matrix():
+    with pytest.raises(ValueError, match="diagonal"):
+        oblate_saddle_system("fem-p1").near_field(eliminate_s=True)
 
 
 _LEAK_PROBE = """

@@ -26,7 +26,9 @@ system at an earlier step, made by one of two factorisers:
   (with the operator's own H: M s - dt κ H v - Dᵀγ = 0, and no w; with a lumped, diagonal
   M the same with H = K M⁻¹K, w eliminated exactly: 6N + n_c unknowns instead of 9N + n_c,
   at 2562 nodes a MUMPS factorisation of 0.72 s and solves of 16.9 ms against 1.02 s and
-  21.5 ms, the same solution to 4e-13, measured 2026-12-22 on two threads).
+  21.5 ms, the same solution to 4e-13, measured 2026-12-22 on two threads; from
+  :data:`NEAR_FIELD_ELIMINATE_S_MIN` nodes on s is eliminated too, 3N + n_c unknowns,
+  whose factors are the smaller ones there).
 
   The high-frequency modes, the stiff ones, are local: G_n acts on them as G does, and GMRES
   absorbs the smooth remainder in a number of iterations that grows slowly with N
@@ -174,10 +176,12 @@ class SaddleSystem:
         A[n3 + Dc.row, Dc.col] = Dc.data
         return A
 
-    def near_field(self) -> sp.csc_matrix:
+    def near_field(self, eliminate_s: bool = False) -> sp.csc_matrix:
         """The sparse extended system of :func:`near_field_lu`: (9N + n_c)², unknowns
         (v, s, w, γ), or (6N + n_c)², unknowns (v, s, γ), with the operator's own H or,
-        for a diagonal M, H = K M⁻¹K."""
+        for a diagonal M, H = K M⁻¹K; with ``eliminate_s`` (a diagonal M only) also
+        s = M⁻¹(dt κ H v + Dᵀγ): (3N + n_c)², unknowns (v, γ),
+        (L + dt κ G_n M⁻¹H) v + G_n M⁻¹Dᵀγ = r_1, D v = r_2."""
         n3 = 3 * self.n
         I3 = sp.eye(3, format="csr")
         M3 = sp.kron(self.mass.M, I3, format="csr")
@@ -186,8 +190,17 @@ class SaddleSystem:
         nc = self.D.shape[0]
         Z = None
         H = self.H
-        if H is None and self.mass.diagonal is not None:  # w = M⁻¹K v, eliminated
-            H = self.K @ sp.diags(1.0 / self.mass.diagonal) @ self.K
+        diagonal = self.mass.diagonal
+        if H is None and diagonal is not None:  # w = M⁻¹K v, eliminated
+            H = self.K @ sp.diags(1.0 / diagonal) @ self.K
+        if eliminate_s:
+            if diagonal is None or H is None:
+                raise ValueError("s can be eliminated only with a diagonal (lumped) mass "
+                                 "matrix")
+            GM = Gn @ sp.diags(np.repeat(1.0 / diagonal, 3))  # G_n M⁻¹ (⊗ I3)
+            return sp.bmat([[self.L3 + self.dt_kappa * (GM @ sp.kron(H, I3, format="csr")),
+                             GM @ DT],
+                            [self.D, sp.csr_matrix((nc, nc))]], format="csc")
         if H is not None:  # no auxiliary w: M s - dt κ H v - Dᵀγ = 0
             H3 = sp.kron(H, I3, format="csr")
             A = sp.bmat([[self.L3, Gn, sp.csr_matrix((n3, nc))],
@@ -221,13 +234,25 @@ def dense_lu(system: SaddleSystem):
                                        check_finite=False).astype(np.float64)
 
 
+#: the near-field system of a diagonal (lumped) mass matrix in its (3N + n_c)² form, s
+#: eliminated (:meth:`SaddleSystem.near_field`), from this many nodes on; below, the
+#: (6N + n_c)² form. Measured (MUMPS, the paper's initial system, two threads, two rounds,
+#: 2026-12-22; ``benchmarks/bench_near_field.py``): factor entries 2.0e7 (6N) against 3.0e7
+#: (3N) at 2562 nodes, solves 18.9-19.5 against 19.5-20.6 ms, factorisations 0.88-1.31
+#: against 1.83-2.09 s; at 10242 nodes 1.0e8 against 8.1e7, 77.6-80.6 against 56.7-58.8 ms,
+#: 5.97-6.26 against 4.99-5.34 s. The boundary at their geometric mean
+NEAR_FIELD_ELIMINATE_S_MIN = 5100
+
+
 def near_field_lu(system: SaddleSystem):
     """Factoriser: the sparse LU (:func:`vesifem.linalg.sparse_lu`: MUMPS, else SuperLU) of
-    the near-field system (module docstring);
+    the near-field system (module docstring; with a lumped M from
+    :data:`NEAR_FIELD_ELIMINATE_S_MIN` nodes on in its (3N + n_c)² form);
     returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side
     (r_1, 0, 0, r_2)."""
     n3, nc = 3 * system.n, system.D.shape[0]
-    A = system.near_field()
+    A = system.near_field(eliminate_s=system.mass.diagonal is not None
+                          and system.n >= NEAR_FIELD_ELIMINATE_S_MIN)
     m = A.shape[0] - nc  # the (v, s[, w]) unknowns
     lu = sparse_lu(A)
 
