@@ -237,7 +237,8 @@ def dense_lu(system: SaddleSystem):
 #: the near-field system of a diagonal (lumped) mass matrix in its (3N + n_c)² form, s
 #: eliminated (:meth:`SaddleSystem.near_field`), from this many nodes on; below, the
 #: (6N + n_c)² form. Measured (MUMPS, the paper's initial system, two threads, two rounds,
-#: 2026-12-22; ``benchmarks/bench_near_field.py``): factor entries 2.0e7 (6N) against 3.0e7
+#: 2026-12-22, an experiment reading MUMPS's INFOG(29); the solves and factorisations timed
+#: as ``benchmarks/bench_near_field.py`` does): factor entries 2.0e7 (6N) against 3.0e7
 #: (3N) at 2562 nodes, solves 18.9-19.5 against 19.5-20.6 ms, factorisations 0.88-1.31
 #: against 1.83-2.09 s; at 10242 nodes 1.0e8 against 8.1e7, 77.6-80.6 against 56.7-58.8 ms,
 #: 5.97-6.26 against 4.99-5.34 s. The boundary at their geometric mean
@@ -248,8 +249,8 @@ def near_field_lu(system: SaddleSystem):
     """Factoriser: the sparse LU (:func:`vesifem.linalg.sparse_lu`: MUMPS, else SuperLU) of
     the near-field system (module docstring; with a lumped M from
     :data:`NEAR_FIELD_ELIMINATE_S_MIN` nodes on in its (3N + n_c)² form);
-    returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side
-    (r_1, 0, 0, r_2)."""
+    returns r (3N + n_c) -> the (v, γ) part of its solution with right-hand side r_1 in the
+    velocity rows, r_2 in the constraint rows and zeros in the auxiliary (s, w) rows."""
     n3, nc = 3 * system.n, system.D.shape[0]
     A = system.near_field(eliminate_s=system.mass.diagonal is not None
                           and system.n >= NEAR_FIELD_ELIMINATE_S_MIN)
