@@ -25,8 +25,9 @@ system at an earlier step, made by one of two factorisers:
 
   (with the operator's own H: M s - dt κ H v - Dᵀγ = 0, and no w; with a lumped, diagonal
   M the same with H = K M⁻¹K, w eliminated exactly: 6N + n_c unknowns instead of 9N + n_c,
-  at 2562 nodes a MUMPS factorisation of 0.72 s and solves of 16.9 ms against 1.02 s and
-  21.5 ms, the same solution to 4e-13, measured 2026-12-22 on two threads; from
+  at 2562 nodes a MUMPS factorisation of 0.86 s and solves of 17.8 ms against 0.98 s and
+  23.0 ms, the same solution to 4e-13 (``benchmarks/bench_near_field.py``, two threads,
+  2026-12-22); from
   :data:`NEAR_FIELD_ELIMINATE_S_MIN` nodes on s is eliminated too, 3N + n_c unknowns,
   whose factors are the smaller ones there).
 
