@@ -120,7 +120,7 @@ def price_case(level: int, dt: float) -> dict:
                matvec_s=_median_seconds(lambda: system.matvec(z), 10))
     factorisers = {"near_field_lu": si.near_field_lu,
                    "coarse_corrected": si.CoarseCorrected(si.near_field_lu, op.tension_nodes)}
-    if system.G.dense() is not None and system.size <= 11000:
+    if system.G.stores_matrix and system.size <= 11000:
         factorisers["dense_lu"] = si.dense_lu
     for name, factorise in factorisers.items():
         t0 = time.perf_counter()

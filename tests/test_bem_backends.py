@@ -138,39 +138,45 @@ def test_single_precision_dense_backend_applies_its_entries_exactly(rng):
     assert np.abs(single.apply(f) - 3 * single.apply(g) - exact).max() < 1e-15 * scale
 
 
-def test_single_precision_corrected_backend_rounds_as_a_float32_sum(rng):
-    """The corrected backend stores point sum plus correction in float32 like the dense one:
-    each entry is the point-sum kernel p rounded, then the k per-element corrections c_1..c_k
-    of its pairs added one by one in float32, so by the recursive-summation bound (Higham,
-    Accuracy and Stability of Numerical Algorithms, 2nd ed., eq. 4.4, with the first
-    rounding of p) |K32 - K64| <= γ_{k+1} (|p| + Σ|c_l|), γ_n = n u / (1 - n u), u = 2^-24;
-    the apply uses exactly those entries; the matrix takes half the bytes of the float64
-    one; and ``kernel_fits`` counts 4 bytes per entry (10242 nodes fit the default 4 GiB in
-    float32, not in float64)."""
+def test_single_precision_corrected_backend_stores_each_kernel_pair_once(rng):
+    """The corrected backend stores the point sum's kernel matrix S, scale G(x_i, x_j)
+    without the weights, by its upper slabs (vesifem.bem.symmetric) and the correction as a
+    sparse matrix in double precision. Asserted: the full S it represents equals the
+    kernel matrix of every pair evaluated separately (point_sum.kernel_matrix; the lower
+    triangle stands for G(x_j, x_i)ᵀ: Blake's reciprocity) to double rounding; in float32
+    each entry is the float64 one rounded (|S32 - S64| <= 2^-24 |S64|); the apply is the
+    operator S32 diag(w) + C with exactly those entries (to double rounding, so GMRES sees a
+    linear map), which ``dense()`` returns; the float32 storage takes half the bytes of the
+    float64 one, about half of the (3N)² matrix's at 10242 nodes, and ``kernel_fits``
+    counts it (the default 4 GiB holds 15383 nodes in float32)."""
     from vesifem.bem.backends import kernel_fits
-    from vesifem.bem.point_sum import kernel_matrix, pair_add_dense
+    from vesifem.bem.point_sum import kernel_matrix
+    from vesifem.bem.symmetric import symmetric_entries
 
-    f, single, _, K32, K64 = _single_and_double("corrected")
-    L, pairs = single.layer, single.pairs
-    dofs, ndofs = L.data[1], L.data[2]
-    point = np.empty(K64.shape)
-    kernel_matrix(L.green, L.targets, single.sources, single.weights, True, L.scale, point)
-    magnitude = np.abs(point)
-    pair_add_dense(pairs.ptr, pairs.elem, dofs, ndofs, np.abs(single.correction_blocks),
-                   magnitude)
-    adds = np.zeros(K64.shape)
-    pair_add_dense(pairs.ptr, pairs.elem, dofs, ndofs,
-                   np.ones_like(single.correction_blocks), adds)
-    u = 2.0**-24
-    gamma = (adds + 1) * u / (1 - (adds + 1) * u)
-    err = np.abs(K32.astype(np.float64) - K64)
-    assert (err <= gamma * magnitude).all()
-    assert err.max() > 0  # (really rounded)
-    assert K32.nbytes * 2 == K64.nbytes
-    exact = (K32.astype(np.float64) @ f.ravel()).reshape(-1, 3)
-    assert np.abs(single.apply(f) - exact).max() < 1e-15 * np.abs(K32).max() * np.abs(f).sum()
-    assert kernel_fits(10242, BemOptions())
-    assert not kernel_fits(10242, BemOptions(single_precision=False))
+    m, P, f = _case(2, "wall")
+    surf = BemSurface.from_mesh(m)
+    single = make_single_layer(surf, P, True, 1.0, BemOptions(backend="corrected"))
+    double = make_single_layer(surf, P, True, 1.0,
+                               BemOptions(backend="corrected", single_precision=False))
+    S32, S64 = single.S.toarray(), double.S.toarray()
+    assert S32.dtype == np.float32 and S64.dtype == np.float64
+    L, n = single.layer, P.shape[0]
+    full = np.empty(S64.shape)
+    kernel_matrix(L.green, L.targets, single.sources, np.ones(n), True, L.scale, full)
+    assert np.abs(S64 - full).max() <= 1e-15 * np.abs(full).max()
+    err = np.abs(S32.astype(np.float64) - S64)
+    assert (err <= 2.0**-24 * np.abs(S64)).all() and err.max() > 0  # (really rounded)
+    C = single.correction.tosparse().toarray()
+    A = S32.astype(np.float64) * single.w3[None, :] + C
+    assert np.array_equal(single.dense(), A)
+    g = rng.normal(size=f.shape)
+    exact = (A @ (f - 3 * g).ravel()).reshape(-1, 3)
+    scale = np.abs(A).max() * np.abs(f - 3 * g).sum()
+    assert np.abs(single.apply(f - 3 * g) - exact).max() < 1e-15 * scale
+    assert np.abs(single.apply(f) - 3 * single.apply(g) - exact).max() < 1e-15 * scale
+    assert single.S.nbytes * 2 == double.S.nbytes == 8 * symmetric_entries(n)
+    assert symmetric_entries(10242) < 0.51 * (3 * 10242) ** 2
+    assert kernel_fits(15383, BemOptions()) and not kernel_fits(15384, BemOptions())
 
 
 def test_bad_bem_settings_are_refused():

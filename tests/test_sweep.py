@@ -220,11 +220,15 @@ def _table(path: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def quick_sweep(tmp_path_factory):
-    from vesifem.sweep.driver import run_sweep
+    from vesifem.sweep.driver import THREAD_VARIABLES, run_sweep
 
     out = tmp_path_factory.mktemp("quick")
     spec = SweepSpec.from_toml(QUICK)
+    before = {v: os.environ.get(v) for v in THREAD_VARIABLES}
     run_sweep(spec, out, progress=False)
+    # the workers' thread counts must not leak into this process (numba rereads them at
+    # every compilation and refuses a change once its threads run)
+    assert {v: os.environ.get(v) for v in THREAD_VARIABLES} == before
     return spec, out
 
 

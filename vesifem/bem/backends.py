@@ -7,7 +7,9 @@ u(x_i) = (1/8πη) ∫_S G(x_i, y) f(y) dS(y) of :mod:`vesifem.bem.single_layer`
 * ``near_matrix()``: the sparse local part (the exact integrals over the elements within
   ``BemOptions.preconditioner_ratio`` element diameters of each target), from which the
   solvers build their preconditioners;
-* ``dense()``: the (3M, 3N) matrix where the backend stores one, else None.
+* ``stores_matrix``, ``matmat`` and ``dense()``: whether the backend holds its matrix (then
+  a product with many columns is one pass over it, in the stored precision), and that
+  (3M, 3N) matrix (None where it holds none).
 
 Backends:
 
@@ -17,9 +19,10 @@ Backends:
 * :class:`CorrectedBackend` - a point sum over the density points (N² kernel evaluations,
   against 3·N·T ≈ 6 N² for the full quadrature) plus a sparse *near-field correction*: for the
   elements within ``correction_ratio`` diameters of a target, the exact element integral
-  minus the point-sum terms it replaces. Point sum and correction are stored as one matrix
-  where it fits (``kernel_bytes_max``; single precision as the dense backend's), else the
-  kernels are evaluated matrix-free at every apply.
+  minus the point-sum terms it replaces. The point sum's kernel matrix is symmetric and is
+  stored once for each pair (:mod:`vesifem.bem.symmetric`: 18 N² bytes in single precision,
+  applied in double) where it fits ``kernel_bytes_max``, else the kernels are evaluated
+  matrix-free at every apply; the correction is a sparse matrix in double precision.
 * :class:`FmmBackend` - the same point sum by the fast multipole method (fmm3dpy, ``fmm_eps``):
   free space by one Stokes FMM; the wall by the half-space representation of Gimbutas,
   Greengard & Veerapaneni (J. Fluid Mech. 776, R1, 2015): Blake's tensor is
@@ -51,16 +54,18 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from vesifem.bem.point_sum import (
+    bsr_apply,
     kernel_apply,
-    kernel_matrix,
     mixed_matvec,
-    pair_add_dense,
-    pair_apply,
-    pair_point_blocks,
+    pair_block_slots,
+    pair_block_sum,
+    pair_point_subtract,
     self_image_apply,
 )
 from vesifem.bem.single_layer import BemOptions, BemSurface, SingleLayer
+from vesifem.bem.symmetric import SlabSymmetric, symmetric_entries
 from vesifem.conventions import WALL_AXIS
+from vesifem.geometry.arrays import kernel_input
 
 logger = logging.getLogger(__name__)
 
@@ -135,6 +140,51 @@ def blocks_to_csr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs:
     return sp.csr_matrix((blocks[valid].ravel(), (rows.ravel(), cols.ravel())), shape=shape)
 
 
+@dataclass(frozen=True)
+class BlockSparse:
+    """A (3M, 3N) sparse matrix of 3 × 3 blocks (BSR), in the arrays the kernels take.
+
+    Attributes:
+        indptr: (M + 1,) block row i is indptr[i]:indptr[i+1].
+        indices: (B,) the block columns.
+        data: (B, 3, 3) the blocks.
+        shape: (3M, 3N).
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    shape: tuple[int, int]
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.indptr.nbytes + self.indices.nbytes + self.data.nbytes)
+
+    def apply(self, f: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """u (M, 3) += B f for f (N, 3) (rows in parallel); returns u."""
+        bsr_apply(self.indptr, self.indices, self.data, kernel_input(f), u)
+        return u
+
+    def tosparse(self) -> sp.bsr_matrix:
+        return sp.bsr_matrix((self.data, self.indices, self.indptr), shape=self.shape)
+
+
+def blocks_to_bsr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs: np.ndarray,
+                  shape: tuple[int, int]) -> BlockSparse:
+    """The (3M, 3N) block-sparse matrix of per-pair element blocks (P, nmax, 3, 3), the
+    blocks of each (target, dof) summed: the matrix of :func:`blocks_to_csr`, made in
+    O(P nmax) without sorting."""
+    elem, ndofs = kernel_input(pairs.elem, np.int64), kernel_input(ndofs, np.int64)
+    dofs, ptr = kernel_input(dofs, np.int64), kernel_input(pairs.ptr, np.int64)
+    slots = np.empty((pairs.size, dofs.shape[1]), dtype=np.int64)
+    indptr, indices = pair_block_slots(ptr, elem, dofs, ndofs, shape[1] // 3, slots)
+    data = np.zeros((indices.size, 3, 3))
+    pair_block_sum(ptr, elem, ndofs, kernel_input(slots, np.int64),
+                   kernel_input(blocks, np.float64), data)
+    return BlockSparse(kernel_input(indptr, np.int64), kernel_input(indices, np.int64),
+                       kernel_input(data, np.float64), shape)
+
+
 # -- the operator interface ---------------------------------------------------------------
 def stored_dtype(options: BemOptions) -> type:
     """The dtype a backend stores a dense matrix in: float32 where
@@ -185,16 +235,23 @@ class SingleLayerOperator(ABC):
     def matmat(self, W: np.ndarray) -> np.ndarray:
         """G W for k flat node-major columns W (3N, k) -> (3M, k).
 
-        Where the backend stores its matrix, one BLAS product in the stored precision (in
-        float32 for the default single-precision matrix: 2^-24 relative per rounding, for
-        preconditioners, not the Krylov operator itself); else k applies."""
-        A = self.dense()
-        if A is not None:
-            return np.asarray(A @ np.asarray(W, dtype=A.dtype), dtype=np.float64)
+        Where the backend stores its matrix (:attr:`stores_matrix`), BLAS products in the
+        stored precision (in float32 for the default single-precision matrix: 2^-24
+        relative per rounding, for preconditioners, not the Krylov operator itself); else
+        k applies."""
         return np.column_stack([self.matvec(W[:, j]) for j in range(W.shape[1])])
 
+    @property
+    def stores_matrix(self) -> bool:
+        """Whether the backend holds its matrix: :meth:`matmat` is then one pass over it."""
+        return False
+
     def dense(self) -> np.ndarray | None:
-        """The (3M, 3N) matrix if this backend stores it, else None."""
+        """The (3M, 3N) matrix where the backend stores one, else None."""
+        return None
+
+    def storage(self) -> np.ndarray | None:
+        """The array that holds the stored matrix, for the next geometry's ``buffer``."""
         return None
 
     @property
@@ -240,7 +297,17 @@ class DenseBackend(SingleLayerOperator):
     def apply(self, f: np.ndarray) -> np.ndarray:
         return stored_apply(self.G, f)
 
+    def matmat(self, W: np.ndarray) -> np.ndarray:
+        return np.asarray(self.G @ np.asarray(W, dtype=self.G.dtype), dtype=np.float64)
+
+    @property
+    def stores_matrix(self) -> bool:
+        return True
+
     def dense(self) -> np.ndarray:
+        return self.G
+
+    def storage(self) -> np.ndarray:
         return self.G
 
     @property
@@ -250,7 +317,8 @@ class DenseBackend(SingleLayerOperator):
 
 class _PointSumBackend(SingleLayerOperator):
     """Shared part of the point-sum backends: density points, weights and the sparse
-    near-field correction (exact minus point sum) within ``correction_ratio`` diameters."""
+    near-field correction (exact minus point sum) within ``correction_ratio`` diameters, as
+    a (3M, 3N) sparse matrix in double precision."""
 
     def __init__(self, layer: SingleLayer):
         super().__init__(layer)
@@ -265,24 +333,21 @@ class _PointSumBackend(SingleLayerOperator):
         pairs = self._pairs(L.options.correction_ratio)
         exact = L.pair_blocks(pairs.ptr, pairs.elem)
         t1 = time.perf_counter()
-        point = np.empty_like(exact)
-        pair_point_blocks(L.green, L.targets, self.sources, pairs.ptr, pairs.elem, dofs, ndofs,
-                          W, True, L.scale, point)
-        exact -= point
-        self.pairs, self.correction_blocks = pairs, exact  # exact - point sum, per pair
+        pair_point_subtract(L.green, L.targets, self.sources, pairs.ptr, pairs.elem, dofs,
+                            ndofs, W, True, L.scale, exact)  # exact - point sum
+        self.pairs = pairs
+        # exact - point sum, the pairs' blocks summed per (row, column)
+        self.correction = blocks_to_bsr(pairs, exact, dofs, ndofs, self.shape)
         self.n_pairs = pairs.size
         self.timings.update(near_quadrature=t1 - t0, correction=time.perf_counter() - t1)
 
     def correct(self, f: np.ndarray, u: np.ndarray) -> np.ndarray:
         """u (M, 3) += the near-field correction applied to f (N, 3); returns u."""
-        L = self.layer
-        pair_apply(self.pairs.ptr, self.pairs.elem, L.data[1], L.data[2],
-                   self.correction_blocks, np.ascontiguousarray(f, dtype=np.float64), u)
-        return u
+        return self.correction.apply(f, u)
 
     @property
     def memory_bytes(self) -> int:
-        return int(self.correction_blocks.nbytes)
+        return self.correction.nbytes
 
 
 class CorrectedBackend(_PointSumBackend):
@@ -290,47 +355,65 @@ class CorrectedBackend(_PointSumBackend):
 
     Args:
         layer: the single layer.
-        store_kernel: keep the (3M, 3N) operator, point sum plus correction, as a matrix
-            (36 N² bytes in single precision, ``BemOptions.single_precision``, applied in
-            double; 72 N² in double) instead of evaluating the N² kernels at every apply.
-        buffer: optional array of that shape and precision to fill with the matrix (reused
-            across steps).
+        store_kernel: keep the point sum's symmetric kernel matrix
+            (:class:`~vesifem.bem.symmetric.SlabSymmetric`: 18 N² bytes in single
+            precision, ``BemOptions.single_precision``, applied in double; 36 N² in double)
+            instead of evaluating the N² kernels at every apply.
+        buffer: optional flat array of that length and precision to fill (reused across
+            steps).
     """
 
     def __init__(self, layer: SingleLayer, store_kernel: bool = True,
                  buffer: np.ndarray | None = None):
         super().__init__(layer)
-        self.K: np.ndarray | None = None
+        self.S: SlabSymmetric | None = None
+        # the weights per flat node-major entry: S diag(w3) is the point sum
+        self.w3 = np.repeat(self.weights, 3)
         if store_kernel:
             t0 = time.perf_counter()
-            dtype = stored_dtype(layer.options)
-            if buffer is None or buffer.shape != layer.shape or buffer.dtype != dtype:
-                buffer = np.empty(layer.shape, dtype=dtype)
-            # in float32 each entry is the rounded point-sum kernel plus its per-element
-            # corrections, summed in float32 (a recursive sum of a few terms, error bound in
-            # tests/test_bem_backends.py); 2^-24 relative per rounding
-            kernel_matrix(layer.green, layer.targets, self.sources, self.weights, True,
-                          layer.scale, buffer)
-            pair_add_dense(self.pairs.ptr, self.pairs.elem, layer.data[1], layer.data[2],
-                           self.correction_blocks, buffer)  # K is now the whole operator
-            self.K = buffer
+            # each entry the rounded scale G(x_i, x_j) (2^-24 relative in float32)
+            self.S = SlabSymmetric(layer.green, self.sources, layer.scale,
+                                   stored_dtype(layer.options), buffer)
             self.timings["kernel_matrix"] = time.perf_counter() - t0
 
     def apply(self, f: np.ndarray) -> np.ndarray:
         f = np.ascontiguousarray(f, dtype=np.float64).reshape(-1, 3)
-        if self.K is not None:
-            return stored_apply(self.K, f)
-        out = np.empty((self.layer.targets.shape[0], 3))
-        kernel_apply(self.layer.green, self.layer.targets, self.sources, self.weights, f,
-                     True, self.layer.scale, out)
-        return self.correct(f, out)
+        if self.S is not None:
+            u = self.S.matvec(self.w3 * f.ravel()).reshape(-1, 3)
+        else:
+            u = np.empty((self.layer.targets.shape[0], 3))
+            kernel_apply(self.layer.green, self.layer.targets, self.sources, self.weights, f,
+                         True, self.layer.scale, u)
+        return self.correct(f, u)
+
+    def matmat(self, W: np.ndarray) -> np.ndarray:
+        if self.S is None:
+            return super().matmat(W)
+        W = np.asarray(W, dtype=np.float64)
+        return np.asarray(self.S.matmat(self.w3[:, None] * W), dtype=np.float64) \
+            + self.correction.tosparse() @ W
+
+    @property
+    def stores_matrix(self) -> bool:
+        return self.S is not None
 
     def dense(self) -> np.ndarray | None:
-        return self.K
+        """The operator's (3M, 3N) matrix in double precision (its entries exactly: the
+        stored kernels times the weights, plus the correction), made on each call."""
+        if self.S is None:
+            return None
+        A = self.S.toarray().astype(np.float64)
+        A *= self.w3[None, :]
+        C = self.correction.tosparse().tocoo()
+        np.add.at(A, (C.row, C.col), C.data)
+        return A
+
+    def storage(self) -> np.ndarray | None:
+        return None if self.S is None else self.S.buffer
 
     @property
     def memory_bytes(self) -> int:
-        return super().memory_bytes + (0 if self.K is None else int(self.K.nbytes))
+        return super().memory_bytes + (0 if self.S is None else self.S.nbytes)
 
 
 class FmmBackend(_PointSumBackend):
@@ -401,9 +484,11 @@ def fmm_available() -> bool:
 
 
 def kernel_fits(n: int, options: BemOptions) -> bool:
-    """Whether the dense (3N)² matrix of n dofs, in the stored precision (:func:`stored_dtype`:
-    36 N² bytes in float32, 72 N² in float64), fits ``options.kernel_bytes_max``."""
-    return 9 * np.dtype(stored_dtype(options)).itemsize * n * n <= options.kernel_bytes_max
+    """Whether the corrected backend's symmetric kernel matrix of n dofs, in the stored
+    precision (:func:`stored_dtype`; about 18 N² bytes in float32, 36 N² in float64:
+    :func:`~vesifem.bem.symmetric.symmetric_entries`), fits ``options.kernel_bytes_max``."""
+    itemsize = np.dtype(stored_dtype(options)).itemsize
+    return itemsize * symmetric_entries(n) <= options.kernel_bytes_max
 
 
 def resolve_backend(n: int, options: BemOptions) -> str:
@@ -425,8 +510,8 @@ def make_single_layer(surface: BemSurface, points: np.ndarray, wall: bool, visco
                       options: BemOptions, buffer: np.ndarray | None = None
                       ) -> SingleLayerOperator:
     """The single layer of ``surface`` at ``points`` (N, 3) with the backend of
-    ``options.backend`` (:func:`resolve_backend`); ``buffer`` a reusable (3M, 3N) array for
-    the backends that store a dense matrix."""
+    ``options.backend`` (:func:`resolve_backend`); ``buffer`` a reusable array for the
+    backends that store their matrix (a previous operator's :meth:`storage`)."""
     layer = surface.single_layer(points, wall, viscosity, options)
     name = resolve_backend(surface.n_dofs, options)
     if name == "dense":

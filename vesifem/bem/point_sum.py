@@ -101,17 +101,19 @@ def kernel_apply(green, targets, sources, weights, density, skip_self, scale, ou
 
 
 @nb.njit(cache=True, parallel=True)
-def pair_point_blocks(green, targets, sources, pair_ptr, pair_elem, dofs, ndofs, elem_weights,
-                      skip_self, scale, out):
-    """The point-sum share of listed (target, element) pairs: block a of pair p = (i, e) is
-    scale G(x_i, y_d) W_ea, d = dofs[e, a], W_ea = ∫_e N_a dS (zero where ``skip_self`` and
-    d == i).
+def pair_point_subtract(green, targets, sources, pair_ptr, pair_elem, dofs, ndofs, elem_weights,
+                        skip_self, scale, blocks):
+    """Subtract the point-sum share of listed (target, element) pairs from their blocks:
+    block a of pair p = (i, e) loses scale G(x_i, y_d) W_ea, d = dofs[e, a],
+    W_ea = ∫_e N_a dS (nothing where ``skip_self`` and d == i). In place: the exact element
+    integrals become the near-field correction without a second (P, nmax, 3, 3) array
+    (0.48 GB at 10242 nodes).
 
     Args:
         pair_ptr, pair_elem: CSR list of the elements paired with each target.
         dofs, ndofs: (E, nmax) dofs of each element and (E,) their number.
         elem_weights: (E, nmax) W.
-        out: (P, nmax, 3, 3), overwritten.
+        blocks: (P, nmax, 3, 3), updated.
     """
     M = targets.shape[0]
     for i in nb.prange(M):
@@ -119,52 +121,81 @@ def pair_point_blocks(green, targets, sources, pair_ptr, pair_elem, dofs, ndofs,
         x = targets[i]
         for p in range(pair_ptr[i], pair_ptr[i + 1]):
             e = pair_elem[p]
-            for a in range(out.shape[1]):
+            for a in range(ndofs[e]):
                 d = dofs[e, a]
-                if a >= ndofs[e] or (skip_self and d == i):
-                    for k in range(3):
-                        for m in range(3):
-                            out[p, a, k, m] = 0.0
+                if skip_self and d == i:
                     continue
                 green_eval(green, x, sources[d], G)
                 c = scale * elem_weights[e, a]
                 for k in range(3):
                     for m in range(3):
-                        out[p, a, k, m] = c * G[k, m]
+                        blocks[p, a, k, m] -= c * G[k, m]
 
 
-@nb.njit(cache=True, parallel=True)
-def pair_apply(pair_ptr, pair_elem, dofs, ndofs, blocks, density, out):
-    """``out`` (M, 3) += Σ_pairs of target i Σ_a blocks[p, a] f_{dofs[e, a]}: a sparse
-    operator stored as per-pair element blocks (P, nmax, 3, 3), applied matrix-free."""
-    M = out.shape[0]
-    for i in nb.prange(M):
-        u0 = u1 = u2 = 0.0
+@nb.njit(cache=True)
+def pair_block_slots(pair_ptr, pair_elem, dofs, ndofs, n_dofs, slots):
+    """The block-sparse pattern of per-pair element blocks: target i's row holds one 3 × 3
+    block per distinct dof of its pairs' elements (in the order first met).
+
+    Args:
+        pair_ptr, pair_elem: the pairs, sorted by target (CSR).
+        dofs, ndofs: (E, nmax), (E,) the element dofs.
+        n_dofs: N, the columns' dofs.
+        slots: (P, nmax) int64, overwritten: the block of (pair p, element dof a).
+
+    Returns:
+        indptr (M + 1,), indices (B,): the block rows and block columns (BSR).
+    """
+    M = pair_ptr.size - 1
+    where = np.full(n_dofs, -1, dtype=np.int64)
+    indices = np.empty(slots.size, dtype=np.int64)
+    indptr = np.zeros(M + 1, dtype=np.int64)
+    nb_ = 0
+    for i in range(M):
         for p in range(pair_ptr[i], pair_ptr[i + 1]):
             e = pair_elem[p]
             for a in range(ndofs[e]):
                 d = dofs[e, a]
-                f0, f1, f2 = density[d, 0], density[d, 1], density[d, 2]
-                u0 += blocks[p, a, 0, 0] * f0 + blocks[p, a, 0, 1] * f1 + blocks[p, a, 0, 2] * f2
-                u1 += blocks[p, a, 1, 0] * f0 + blocks[p, a, 1, 1] * f1 + blocks[p, a, 1, 2] * f2
-                u2 += blocks[p, a, 2, 0] * f0 + blocks[p, a, 2, 1] * f1 + blocks[p, a, 2, 2] * f2
-        out[i, 0] += u0
-        out[i, 1] += u1
-        out[i, 2] += u2
+                if where[d] < indptr[i]:  # not yet in row i
+                    where[d] = nb_
+                    indices[nb_] = d
+                    nb_ += 1
+                slots[p, a] = where[d]
+        indptr[i + 1] = nb_
+    return indptr, indices[:nb_].copy()
 
 
 @nb.njit(cache=True, parallel=True)
-def pair_add_dense(pair_ptr, pair_elem, dofs, ndofs, blocks, out):
-    """``out`` (3M, 3N) += the per-pair element blocks (P, nmax, 3, 3), node-major."""
+def pair_block_sum(pair_ptr, pair_elem, ndofs, slots, blocks, data):
+    """``data`` (B, 3, 3) += the per-pair element blocks (P, nmax, 3, 3) at their slots
+    (:func:`pair_block_slots`; a target's slots are its own, so its rows run in parallel)."""
     M = pair_ptr.size - 1
     for i in nb.prange(M):
         for p in range(pair_ptr[i], pair_ptr[i + 1]):
             e = pair_elem[p]
             for a in range(ndofs[e]):
-                c = 3 * dofs[e, a]
+                b = slots[p, a]
                 for k in range(3):
                     for m in range(3):
-                        out[3 * i + k, c + m] += blocks[p, a, k, m]
+                        data[b, k, m] += blocks[p, a, k, m]
+
+
+@nb.njit(cache=True, parallel=True)
+def bsr_apply(indptr, indices, data, density, out):
+    """``out`` (M, 3) += B f for a block-sparse B (3 × 3 blocks: row pointers (M + 1,),
+    block columns (B,), blocks (B, 3, 3); :func:`pair_block_slots`) and f (N, 3), the block
+    rows in parallel."""
+    for i in nb.prange(out.shape[0]):
+        u0 = u1 = u2 = 0.0
+        for b in range(indptr[i], indptr[i + 1]):
+            d = indices[b]
+            f0, f1, f2 = density[d, 0], density[d, 1], density[d, 2]
+            u0 += data[b, 0, 0] * f0 + data[b, 0, 1] * f1 + data[b, 0, 2] * f2
+            u1 += data[b, 1, 0] * f0 + data[b, 1, 1] * f1 + data[b, 1, 2] * f2
+            u2 += data[b, 2, 0] * f0 + data[b, 2, 1] * f1 + data[b, 2, 2] * f2
+        out[i, 0] += u0
+        out[i, 1] += u1
+        out[i, 2] += u2
 
 
 @nb.njit(cache=True, parallel=True)

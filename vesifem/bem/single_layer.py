@@ -88,15 +88,16 @@ class BemOptions:
     fmm_eps: float = 1e-5
     #: the dense and the corrected backend store their matrices in single precision and
     #: apply them with double precision products and sums
-    #: (:func:`vesifem.bem.point_sum.mixed_matvec`): half the memory and half the time per
-    #: apply, which reads the whole matrix. The rounding, 6e-8 relative per entry of the
-    #: dense matrix (a float32 sum of a few terms per corrected entry), is 1e-2-3e-4 of the
-    #: quadrature error (4e-6-2e-4 against a refined reference:
-    #: ``benchmarks/output/bench_quadrature.csv``)
+    #: (:func:`vesifem.bem.point_sum.mixed_matvec`, :mod:`vesifem.bem.symmetric`): half the
+    #: memory and half the time per apply, which reads the whole matrix. The rounding,
+    #: 6e-8 relative per entry (the corrected backend's sparse correction stays in double
+    #: precision), is 1e-2-3e-4 of the quadrature error (4e-6-2e-4 against a refined
+    #: reference: ``benchmarks/output/bench_quadrature.csv``)
     single_precision: bool = True
-    #: largest dense matrix the corrected backend stores (bytes; in the precision of
-    #: ``single_precision``): 4 GiB holds it up to 10922 nodes in float32 (10242 included:
-    #: 3.8 GB), 7723 in float64; beyond, the kernels are evaluated at every apply
+    #: largest kernel matrix the corrected backend stores (bytes, in the precision of
+    #: ``single_precision``; its symmetric half, :func:`vesifem.bem.symmetric.
+    #: symmetric_entries`): 4 GiB holds it up to 15383 nodes in float32 (10242: 1.9 GB),
+    #: 10858 in float64; beyond, the kernels are evaluated at every apply
     kernel_bytes_max: int = 4 * 2**30
     #: auto: dense quadrature up to this many dofs, FMM from ``auto_fmm_min`` on
     auto_dense_max: int = 3000

@@ -209,13 +209,13 @@ class VesicleModel:
         return u
 
     def single_layer(self, X: np.ndarray) -> SingleLayerOperator:
-        """The single layer at points X (N, 3), with the scene's backend; a dense matrix is
-        assembled into the buffer of the previous step (no fresh page faults)."""
+        """The single layer at points X (N, 3), with the scene's backend; a stored matrix is
+        assembled into the previous step's storage (no fresh page faults)."""
         S = make_single_layer(self.bem, X, self.wall, self.viscosity, self.bem_options,
                               self._buffer)
-        dense = S.dense()
-        if dense is not None:
-            self._buffer = dense
+        storage = S.storage()
+        if storage is not None:
+            self._buffer = storage
         return S
 
     def nodal_areas(self, X: np.ndarray) -> np.ndarray:
@@ -371,7 +371,7 @@ class VesicleModel:
 
         P: Callable[[np.ndarray], np.ndarray] = apply
         U = smooth_modes_or_none(self.op.stiffness(X), mass.M, self.coarse_modes) \
-            if self.coarse_modes > 0 and G.dense() is not None else None
+            if self.coarse_modes > 0 and G.stores_matrix else None
         if U is not None:
             Z = tension_space(U, np.asarray(self.op.tension_nodes), nc)
             P = two_level(apply, Z, self._tension_matmat(G, D, mass, Z)) or apply

@@ -227,7 +227,7 @@ def dense_lu(system: SaddleSystem):
     the memory, half the factorisation time and half the time per solve (a solve reads the
     whole factor: memory-bound).
     """
-    if system.G.dense() is None:
+    if not system.G.stores_matrix:
         return near_field_lu(system)
     lu, piv = dense_la.lu_factor(system.dense(np.float32), overwrite_a=True,
                                  check_finite=True)
@@ -375,7 +375,7 @@ class CoarseCorrected:
 
     def __call__(self, system: SaddleSystem) -> Callable[[np.ndarray], np.ndarray]:
         solve = self.base(system)
-        if self.velocity_modes <= 0 or system.G.dense() is None:
+        if self.velocity_modes <= 0 or not system.G.stores_matrix:
             return solve
         Z = self.space(system)
         apply = None if Z is None else two_level(solve, Z, system.matmat(Z))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -198,13 +199,26 @@ def client_for(spec: SweepSpec, scheduler: str | None = None) -> Iterator[Any]:
         return
     threads = str(spec.cluster.threads_per_worker)
     env = {v: threads for v in THREAD_VARIABLES}
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": env,
-                          "distributed.scheduler.allowed-failures": 1}):
-        with LocalCluster(n_workers=spec.cluster.workers, threads_per_worker=1,
-                          processes=True, dashboard_address=":0", env=env,
-                          silence_logs=logging.ERROR) as cluster, \
-                Client(cluster) as client:
-            yield client
+    # distributed's nanny writes its pre-spawn environment into this process's os.environ
+    # at every worker spawn (measured: NUMBA_NUM_THREADS stayed "1" after the cluster
+    # closed), and numba rereads it at each later compilation, which then fails ("Cannot
+    # set NUMBA_NUM_THREADS to a different value once the threads have been launched"): put
+    # the caller's values back
+    saved = {v: os.environ.get(v) for v in THREAD_VARIABLES}
+    try:
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": env,
+                              "distributed.scheduler.allowed-failures": 1}):
+            with LocalCluster(n_workers=spec.cluster.workers, threads_per_worker=1,
+                              processes=True, dashboard_address=":0", env=env,
+                              silence_logs=logging.ERROR) as cluster, \
+                    Client(cluster) as client:
+                yield client
+    finally:
+        for v, value in saved.items():
+            if value is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = value
 
 
 def run_sweep(spec: SweepSpec, out, scheduler: str | None = None,
