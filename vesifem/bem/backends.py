@@ -125,21 +125,6 @@ def near_pairs(targets: np.ndarray, centre: np.ndarray, diam: np.ndarray, ratio:
     return NearPairs(ptr, np.ascontiguousarray(te), np.ascontiguousarray(ti), r)
 
 
-def blocks_to_csr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs: np.ndarray,
-                  shape: tuple[int, int]) -> sp.csr_matrix:
-    """The (3M, 3N) sparse matrix of per-pair element blocks (P, nmax, 3, 3) (duplicates
-    summed)."""
-    nmax = blocks.shape[1]
-    d = dofs[pairs.elem]  # (P, nmax)
-    valid = np.arange(nmax)[None, :] < ndofs[pairs.elem][:, None]
-    k = np.arange(3)
-    rows = 3 * pairs.target[:, None, None, None] + k[None, None, :, None]
-    cols = 3 * d[:, :, None, None] + k[None, None, None, :]
-    rows = np.broadcast_to(rows, blocks.shape)[valid]
-    cols = np.broadcast_to(cols, blocks.shape)[valid]
-    return sp.csr_matrix((blocks[valid].ravel(), (rows.ravel(), cols.ravel())), shape=shape)
-
-
 @dataclass(frozen=True)
 class BlockSparse:
     """A (3M, 3N) sparse matrix of 3 × 3 blocks (BSR), in the arrays the kernels take.
@@ -168,12 +153,17 @@ class BlockSparse:
     def tosparse(self) -> sp.bsr_matrix:
         return sp.bsr_matrix((self.data, self.indices, self.indptr), shape=self.shape)
 
+    def tocsr(self) -> sp.csr_matrix:
+        """The same matrix in CSR, column indices sorted in each row."""
+        A = self.tosparse().tocsr()
+        A.sort_indices()
+        return A
+
 
 def blocks_to_bsr(pairs: NearPairs, blocks: np.ndarray, dofs: np.ndarray, ndofs: np.ndarray,
                   shape: tuple[int, int]) -> BlockSparse:
     """The (3M, 3N) block-sparse matrix of per-pair element blocks (P, nmax, 3, 3), the
-    blocks of each (target, dof) summed: the matrix of :func:`blocks_to_csr`, made in
-    O(P nmax) without sorting."""
+    blocks of each (target, dof) summed, made in O(P nmax) without sorting."""
     elem, ndofs = kernel_input(pairs.elem, np.int64), kernel_input(ndofs, np.int64)
     dofs, ptr = kernel_input(dofs, np.int64), kernel_input(pairs.ptr, np.int64)
     slots = np.empty((pairs.size, dofs.shape[1]), dtype=np.int64)
@@ -269,8 +259,9 @@ class SingleLayerOperator(ABC):
         if self._near is None:
             t0 = time.perf_counter()
             pairs = self._pairs(self.layer.options.preconditioner_ratio)
-            self._near = blocks_to_csr(pairs, self.layer.pair_blocks(pairs.ptr, pairs.elem),
-                                       self.layer.data[1], self.layer.data[2], self.shape)
+            self._near = blocks_to_bsr(pairs, self.layer.pair_blocks(pairs.ptr, pairs.elem),
+                                       self.layer.data[1], self.layer.data[2],
+                                       self.shape).tocsr()
             self.timings["near_matrix"] = time.perf_counter() - t0
         return self._near
 
