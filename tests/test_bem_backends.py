@@ -245,3 +245,21 @@ def test_near_field_preconditioner_with_loops_own_hessian():
 def test_near_field_preconditioner_bounds_the_iterations_fine(level):
     assert _iterations(level) <= MAX_ITERATIONS
     assert _iterations(level, explicit=True) <= MAX_ITERATIONS
+
+
+@pytest.mark.parametrize("backend", ["dense", "corrected", "fmm"])
+@pytest.mark.parametrize("single", [True, False])
+def test_stored_matrix_bytes_are_the_operators_storage(backend, single):
+    """What the memory check counts for the stored single layer
+    (:func:`~vesifem.bem.backends.stored_matrix_bytes`) is the array the operator holds,
+    byte for byte (the FMM holds none)."""
+    from vesifem.bem.backends import stored_matrix_bytes
+
+    if backend == "fmm" and not fmm_available():
+        pytest.skip("fmm3dpy is not installed")
+    m, P, _ = _case(2, "wall")
+    opts = BemOptions(backend=backend, single_precision=single)
+    G = make_single_layer(BemSurface.from_mesh(m), P, True, 1.0, opts)
+    stored = G.storage()
+    assert stored_matrix_bytes(P.shape[0], opts) == (0 if stored is None else stored.nbytes)
+    assert (stored is None) == (backend == "fmm")

@@ -241,3 +241,60 @@ def test_quadrature_rule_orders():
                     exact = factorial(p) * factorial(q) / factorial(p + q + 2)
                     assert (w * pts[:, 0] ** p * pts[:, 1] ** q).sum() == pytest.approx(
                         exact, rel=1e-12, abs=1e-15)
+
+
+@pytest.mark.parametrize("valence", [3, 4, 5, 7])
+def test_tangent_masks_span_the_limit_tangent_plane(meshes, valence):
+    """The tangents of :func:`tangent_aspect` (cos/sin first harmonic of the control ring)
+    span the limit surface's tangent plane at the vertex: the exact evaluation's normal
+    x_u × x_v next to the extraordinary vertex and at a regular element's corner is parallel
+    to t1 × t2 on randomly perturbed control points. Next to the vertex (u + v = 3e-12, the
+    k = 38th level of the corner recursion) the normal's deviation from the limit normal
+    decays like (μ/λ)^k, λ = 3/8 + cos(2π/n)/4 the subdominant eigenvalue of the local
+    subdivision matrix and μ the next one (3/8 + cos(4π/n)/4, or 1/8): μ/λ ≤ 0.61 for
+    n = 3 … 7, so the bound is 10 · 0.61^38 ≈ 7e-8."""
+    from vesifem.loop.patches import _Fans
+
+    m = meshes[valence]
+    el = build_elements(m)
+    X = np.asarray(m.points) * (1 + 0.1 * np.random.default_rng(4).random((m.n_points, 1)))
+    fans = _Fans(np.asarray(m.triangles))
+    val = m.topology.valence
+    irr = [e for e in range(el.n_elements)
+           if el.irregular[e] >= 0 and val[el.corners[e, 0]] == valence][:3]
+    reg = [int(e) for e in np.flatnonzero(el.irregular < 0)[:3]]
+    assert irr and reg
+    bound = 10 * 0.61 ** 38
+    for e, uv in [(e, [1e-12, 2e-12]) for e in irr] + [(e, [0.0, 0.0]) for e in reg]:
+        n = el.patch_size[e]
+        B = evaluate_basis(el, e, [uv])[0]
+        P = X[el.patch[e, :n]]
+        normal = np.cross(B[1, :n] @ P, B[2, :n] @ P)
+        v, first = (int(i) for i in el.corners[e, :2])
+        ring = X[fans.ring(v, first)]
+        th = 2 * np.pi * np.arange(ring.shape[0]) / ring.shape[0]
+        masks = np.cross(np.cos(th) @ ring, np.sin(th) @ ring)
+        s = np.linalg.norm(np.cross(normal, masks)) / (np.linalg.norm(normal)
+                                                        * np.linalg.norm(masks))
+        assert s < bound, (valence, e, s)
+
+
+def test_tangent_aspect_is_the_condition_of_the_ring_map():
+    """On the regular icosahedron every ring is a regular pentagon (aspect 1); stretched by s
+    along x, the four vertices whose tangent plane contains the x axis (x = 0) get exactly s,
+    the others less; a ring folded onto a line has no tangent plane (∞)."""
+    from vesifem.loop import subdivision_sphere, tangent_aspect
+
+    m = subdivision_sphere(0)
+    P, T = np.asarray(m.points), np.asarray(m.triangles)
+    assert np.allclose(tangent_aspect(P, T), 1.0, atol=1e-12)
+    s = 3.0
+    a = tangent_aspect(P * [s, 1.0, 1.0], T)
+    on_axis = np.abs(P[:, 0]) < 1e-12
+    assert on_axis.sum() == 4
+    assert np.allclose(a[on_axis], s, rtol=1e-12)
+    assert (a[~on_axis] < s).all() and (a[~on_axis] > 1.0).all()
+    Q = P.copy()
+    Q[:, 1] = 0.0
+    Q[:, 2] = 0.0  # every point on the x axis: all tangents parallel
+    assert np.isinf(tangent_aspect(Q, T)).all() or (tangent_aspect(Q, T) > 1e12).all()

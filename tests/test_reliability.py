@@ -130,7 +130,7 @@ def test_smoothing_fraction_beyond_one_half_is_refused():
 
 
 def test_level_6_dense_is_refused_with_a_memory_estimate(tmp_path):
-    """40962 nodes: the dense single layer alone is 72 N² bytes = 113 GiB."""
+    """40962 nodes: the dense single layer alone is 36 N² bytes = 56 GiB."""
     s = write_scene(tmp_path / "s.toml")
     s.write_text(s.read_text().replace("level = 2", "level = 6")
                  + '\n[bem]\nbackend = "dense"\n')
@@ -141,17 +141,31 @@ def test_level_6_dense_is_refused_with_a_memory_estimate(tmp_path):
     assert time.perf_counter() - t0 < 60  # refused before building anything
 
 
-def test_memory_estimate_counts_the_dense_matrices():
+def test_memory_estimate_counts_the_stored_matrices():
+    from vesifem.bem import BemOptions
+    from vesifem.bem.backends import stored_matrix_bytes
+    from vesifem.bem.symmetric import symmetric_entries
     from vesifem.dynamics.prepare import memory_estimate
 
     n = 2562
-    explicit = memory_estimate(n, n, 0)
-    semi = memory_estimate(n, n, 1)
-    assert explicit - 500 * 2**20 == 72 * n * n  # the (3N)² float64 single layer
+    auto, double = BemOptions(backend="auto"), BemOptions(backend="auto", single_precision=False)
+    # the dense quadrature's (3N)² matrix in the stored precision; the corrected point sum's
+    # symmetric kernel storage while it fits kernel_bytes_max; nothing for the FMM
+    assert stored_matrix_bytes(n, auto) == 4 * (3 * n) ** 2
+    assert stored_matrix_bytes(n, double) == 8 * (3 * n) ** 2
+    assert stored_matrix_bytes(4 * n + 2, auto) == 4 * symmetric_entries(4 * n + 2)
+    assert stored_matrix_bytes(4 * n + 2, double) == 8 * symmetric_entries(4 * n + 2)
+    assert stored_matrix_bytes(4 * n + 2, BemOptions(backend="fmm")) == 0
+    assert stored_matrix_bytes(4 * n + 2, BemOptions(backend="corrected",
+                                                     kernel_bytes_max=2**30)) == 0
+    matrix = stored_matrix_bytes(n, auto)
+    explicit = memory_estimate(n, n, 0, matrix)
+    semi = memory_estimate(n, n, 1, matrix)
+    assert explicit - 500 * 2**20 == matrix + 35_000 * n  # the matrix and the sparse blocks
     # + the single-precision saddle matrix, its transient products and one LU per factorisation
-    assert memory_estimate(n, n, 2) - semi == 4 * (4 * n) ** 2
+    assert memory_estimate(n, n, 2, matrix) - semi == 4 * (4 * n) ** 2
     # without a stored matrix: the sparse correction and sparse LU, linear in N
-    sparse = memory_estimate(4 * n, 4 * n, 2, dense_matrix=False, dense_lu=False)
+    sparse = memory_estimate(4 * n, 4 * n, 2, 0, dense_lu=False)
     assert sparse - 500 * 2**20 == 4 * n * (35_000 + 2 * 150_000)
 
 
@@ -174,7 +188,7 @@ def test_the_dense_lu_stays_within_its_memory_estimate():
         kept, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert peak - before <= memory_estimate(n, nt, 1) - memory_estimate(n, nt, 0)
+    assert peak - before <= memory_estimate(n, nt, 1, 0) - memory_estimate(n, nt, 0, 0)
     assert kept - before == pytest.approx(4 * system.size**2, rel=0.02)
     assert callable(solve)
 

@@ -482,6 +482,21 @@ def kernel_fits(n: int, options: BemOptions) -> bool:
     return itemsize * symmetric_entries(n) <= options.kernel_bytes_max
 
 
+def stored_matrix_bytes(n: int, options: BemOptions) -> int:
+    """Bytes of the matrix that the backend a scene gets for n dofs
+    (:func:`resolve_backend`) stores, in the stored precision: the (3N)² quadrature matrix of
+    ``dense``, the symmetric kernel storage of ``corrected`` while it fits
+    ``kernel_bytes_max`` (:func:`kernel_fits`), else 0 (matrix-free, ``fmm``). Equal to the
+    ``storage()`` array's bytes of the operator built (tests/test_bem_backends.py)."""
+    backend = resolve_backend(n, options)
+    itemsize = np.dtype(stored_dtype(options)).itemsize
+    if backend == "dense":
+        return itemsize * (3 * n) ** 2
+    if backend == "corrected" and kernel_fits(n, options):
+        return itemsize * symmetric_entries(n)
+    return 0
+
+
 def resolve_backend(n: int, options: BemOptions) -> str:
     """The backend a scene gets for n dofs: the named one, or for "auto" the dense
     quadrature below ``auto_dense_max`` dofs, the corrected point sum (stored kernel while it

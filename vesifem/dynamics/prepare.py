@@ -41,16 +41,15 @@ def icosahedral_nodes(level: int) -> int:
 
 
 def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
-                    dense_matrix: bool = True, dense_lu: bool = True) -> int:
+                    matrix_bytes: int, dense_lu: bool = True) -> int:
     """Peak bytes of a run's linear algebra.
 
-    A backend that stores the single layer keeps the (3N)² matrix (72 N² bytes in double
-    precision, counted so also for the single-precision one of the dense and corrected
-    backends: an upper bound; at 10242 nodes the corrected backend's 20-step benchmark
-    peaks at 6.98 GiB, ``benchmarks/output/bench_backends_steps_1220_l5.csv``, where this
-    estimate gives 10.4 GiB); the FMM and
-    matrix-free backends keep only the sparse near-field correction (about 160 pairs of
-    (3 × 3 × 3) blocks per node: 35 kB per node). With the dense LU preconditioner
+    The single layer's stored matrix, ``matrix_bytes``
+    (:func:`~vesifem.bem.backends.stored_matrix_bytes`: 36 N² for the default
+    single-precision ``dense`` backend, about 18 N² for ``corrected``'s symmetric kernel
+    storage, 0 for matrix-free and ``fmm``), plus the sparse near-field blocks (the
+    correction of the point-sum backends, the preconditioner's local part: about 160 pairs of
+    (3 × 3 × 3) blocks per node, counted at 35 kB per node). With the dense LU preconditioner
     (``dense_lu``, small meshes) the semi-implicit schemes also build, transiently, Gᵀ and
     two products of it with the sparse bending factors (3 × 72 N² bytes) and the
     single-precision saddle matrix of size (3N + n_t)², and keep ``lu_factorisations``
@@ -59,10 +58,14 @@ def memory_estimate(n_nodes: int, n_tension: int, lu_factorisations: int,
     near-field LU instead is counted at 150 kB per node and factorisation (MUMPS: 4.0e6
     factor entries at 642 nodes, 2.3e7 at 2562, 8 bytes each: 50 and 71 kB per node, growing
     like log N, plus MUMPS's integer and work arrays). 0.5 GB is added for
-    everything else (operators, DOLFINx, numba).
+    everything else (operators, DOLFINx, numba). At 10242 nodes (corrected, stored, two
+    near-field factorisations) that is 5.5 GiB, where a run's process peaked at 3.80 GB (four
+    steps after one warm-up step in the same model, 2026-12-25) and the step benchmark's
+    process, which builds a second model after its warm-up case, at 5.06 GB; before
+    2026-12-25 the estimate counted 72 N² bytes for any stored matrix (10.7 GiB there).
     """
     n, nt = int(n_nodes), int(n_tension)
-    total = (72 * n * n if dense_matrix else 35_000 * n) + 500 * 2**20
+    total = int(matrix_bytes) + 35_000 * n + 500 * 2**20
     if lu_factorisations > 0:
         if dense_lu:
             total += 216 * n * n + 4 * (1 + lu_factorisations) * (3 * n + nt) ** 2
@@ -96,21 +99,22 @@ def available_memory() -> int:
 def check_memory(scene: Scene, n_nodes: int, n_tension: int | None = None) -> None:
     """Refuse a scene whose dense solves would not fit in the available memory."""
     nt = n_nodes if n_tension is None else n_tension
-    from vesifem.bem.backends import kernel_fits, resolve_backend
+    from vesifem.bem.backends import resolve_backend, stored_matrix_bytes
     from vesifem.dynamics.model import DENSE_LU_MAX
 
     lus = lu_factorisations(scene)
     opts = scene.bem_options()
     backend = resolve_backend(n_nodes, opts)
-    stored = backend == "dense" or (backend == "corrected" and kernel_fits(n_nodes, opts))
+    matrix = stored_matrix_bytes(n_nodes, opts)
+    stored = matrix > 0
     dense_lu = stored and n_nodes <= DENSE_LU_MAX
-    need = memory_estimate(n_nodes, nt, lus, stored, dense_lu)
+    need = memory_estimate(n_nodes, nt, lus, matrix, dense_lu)
     have = available_memory()
     if need > have:
         raise ResourceError(
             f"{n_nodes} nodes with the {scene.time.integrator} integrator and the {backend} "
             f"single layer need about {need / 2**30:.1f} GiB"
-            f"{' (a dense matrix)' if stored else ''}"
+            f"{' (a stored matrix)' if stored else ''}"
             f"{f' and {lus} dense saddle-system LU' if lus and dense_lu else ''}, "
             f"but only {have / 2**30:.1f} GiB is available: use a lower [shape] level"
             + (" or [bem] backend = 'auto'" if stored else ""))

@@ -63,6 +63,49 @@ class _Fans:
         return out
 
 
+def tangent_aspect(control_points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """How near to singular the limit surface is at each control vertex.
+
+    Loop's limit tangents at a vertex of valence n with the counter-clockwise ring
+    X_0 … X_{n-1} are t1 = Σ_k cos(2πk/n) X_k and t2 = Σ_k sin(2πk/n) X_k (the tangent masks;
+    Hoppe et al., SIGGRAPH 1994), the first angular harmonic of the ring. The aspect is the
+    ratio of the two singular values of [t1; t2]: 1 for a regular ring (a regular polygon),
+    c for an affine image of one under a map of condition number c within the tangent plane,
+    ∞ where the tangents are parallel and the limit surface has no tangent plane. It does not
+    depend on where the ring starts.
+
+    Measured (README, "`loop` in long shear runs"; benchmarks/bench_loop_long_run.py): in
+    the long Loop shear run the control ring's aspect follows its limit vertices' ring within
+    2.3 % at 11 of the 12 valence-5 vertices (up to 5.97); at the one on the prolate's tip it
+    parts from it before the blow-up (21.5 against 4.87 at γ̇t 8.65, from 2.91 against 2.91
+    at 7.5) while the force there grows from 150 to 86767.
+
+    Args:
+        control_points: (N, 3) control points (any closed triangulation's vertices).
+        corners: (T, 3) counter-clockwise triangles of a closed mesh.
+
+    Returns:
+        (N,) the aspect of every vertex (NaN for a vertex in no triangle).
+
+    Raises:
+        MeshError: a vertex's fan is open (a boundary) or does not close.
+    """
+    X = np.asarray(control_points, dtype=np.float64)
+    tri = np.asarray(corners, dtype=np.int64)
+    fans = _Fans(tri)
+    first = np.full(X.shape[0], -1, dtype=np.int64)
+    first[tri[:, 0]] = tri[:, 1]
+    first[tri[:, 1]] = tri[:, 2]
+    first[tri[:, 2]] = tri[:, 0]
+    out = np.full(X.shape[0], np.nan)
+    for v in np.flatnonzero(first >= 0):
+        ring = X[fans.ring(int(v), int(first[v]))]
+        th = 2.0 * np.pi * np.arange(ring.shape[0]) / ring.shape[0]
+        s = np.linalg.svd(np.stack([np.cos(th) @ ring, np.sin(th) @ ring]), compute_uv=False)
+        out[v] = s[0] / s[1] if s[1] > 0 else np.inf
+    return out
+
+
 def canonical_patch(fans: _Fans, p0: int, p1: int, p2: int) -> list[int]:
     """Patch slots of triangle (p0, p1, p2) in canonical order; p1 and p2 must be regular.
 
